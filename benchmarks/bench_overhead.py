@@ -1,0 +1,129 @@
+"""Latency and memory of one monitored inference against an unmonitored one.
+
+For K = 2..5 it times ``PFD.predict`` (batched and sequential) against the
+policy's own ``predict_action_chunk`` on the same batch and noise, and reports
+the extra memory PFD holds (the low-rank factors) against the model's
+parameter bytes.  Two models: the tiny SmolVLA pfd-gym trains, and SmolVLA on
+the full-size architecture of its default VLM (SmolVLM2-500M; random weights
+from a config written here, nothing downloaded).
+
+    python benchmarks/bench_overhead.py            # both models
+    python benchmarks/bench_overhead.py --only tiny
+
+Ratios are measured in one run, interleaved, median of ``--repeats`` calls.
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+
+import torch
+
+from pfd_gym import PFD
+from pfd_gym.policies import make_policy_from_config, tiny_smolvla_config
+from pfd_gym.policies.tiny_vlm import write_tiny_vlm
+
+# SmolVLM2-500M-Video-Instruct's architecture (text: SmolLM2-360M, vision: SigLIP-B/16 at 512 px).
+FULL_VLM = dict(
+    hidden_size=960,
+    num_layers=32,
+    num_heads=15,
+    num_kv_heads=5,
+    intermediate_size=2560,
+    vision_hidden_size=768,
+    vision_layers=12,
+    vision_heads=12,
+    vision_intermediate_size=3072,
+    image_size=512,
+    patch_size=16,
+    scale_factor=4,
+)
+
+
+def build(kind: str, tmp: str):
+    if kind == "tiny":
+        config = tiny_smolvla_config()
+        image = 64
+    else:
+        vlm_dir = write_tiny_vlm(f"{tmp}/smolvlm2_500m", **FULL_VLM)
+        # SmolVLA's own defaults (16 VLM layers, chunk 50, 10 denoising steps) on that VLM.
+        config = tiny_smolvla_config(
+            image_size=512, chunk_size=50, vlm_dir=vlm_dir, num_vlm_layers=16, max_state_dim=32, max_action_dim=32
+        )
+        image = 512
+    torch.manual_seed(0)
+    policy = make_policy_from_config(config).eval()
+    g = torch.Generator().manual_seed(0)
+    tokens = torch.randint(10, 60, (1, 8), generator=g)
+    batch = {
+        "observation.images.top": torch.rand(1, 3, image, image, generator=g),
+        "observation.state": torch.rand(1, 4, generator=g),
+        "observation.language.tokens": tokens,
+        "observation.language.attention_mask": torch.ones_like(tokens, dtype=torch.bool),
+    }
+    noise = torch.randn(1, config.chunk_size, config.max_action_dim, generator=g)
+    return policy, batch, noise
+
+
+def timed(fn, repeats: int) -> list[float]:
+    out = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def bench(kind: str, repeats: int, tmp: str) -> list[str]:
+    policy, batch, noise = build(kind, tmp)
+    param_bytes = sum(p.numel() * p.element_size() for p in policy.parameters())
+    rows = []
+    for k in range(2, 6):
+        monitors = {m: PFD(policy, sigma=0.1, num_variants=k, mode=m) for m in ("batched", "sequential")}
+        for m in monitors.values():
+            m.reset()
+            m.predict(dict(batch), noise=noise)  # warm-up
+        policy.predict_action_chunk(dict(batch), noise=noise)
+        times = {"base": [], "batched": [], "sequential": []}
+        for _ in range(repeats):  # interleaved so that machine noise hits all three alike
+            times["base"] += timed(lambda: policy.predict_action_chunk(dict(batch), noise=noise), 1)
+            for name, m in monitors.items():
+                times[name] += timed(lambda: m.predict(dict(batch), noise=noise), 1)
+        med = {name: statistics.median(v) for name, v in times.items()}
+        extra = monitors["batched"].extra_bytes
+        rows.append(
+            f"| {kind} | {k} | {med['base'] * 1e3:.1f} | {med['batched'] * 1e3:.1f} | {med['sequential'] * 1e3:.1f} "
+            f"| {med['batched'] / med['base']:.2f}x | {med['sequential'] / med['base']:.2f}x "
+            f"| {med['batched'] / med['sequential']:.2f} | {param_bytes / 2**20:.1f} | {extra / 2**20:.2f} "
+            f"| {100 * extra / param_bytes:.1f}% |"
+        )
+        print(rows[-1], flush=True)
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", choices=["tiny", "full"], default=None)
+    parser.add_argument("--repeats", type=int, default=None, help="timed calls per setting (default 20 tiny, 3 full)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    header = (
+        "| model | K | unmonitored ms | batched ms | sequential ms | batched / unmonitored "
+        "| sequential / unmonitored | batched / sequential | params MiB | factors MiB | factors / params |\n"
+        "|---|---|---|---|---|---|---|---|---|---|---|"
+    )
+    print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+    print(header, flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        for kind in ["tiny", "full"] if args.only is None else [args.only]:
+            repeats = args.repeats or (20 if kind == "tiny" else 3)
+            bench(kind, repeats, tmp)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,8 @@
+"""pfd-gym: perturbation-based failure detection for robot policies, as a Gymnasium wrapper."""
+
+from .calibration import CalibrationRecord, conformal_threshold
+from .monitors import PFD, Monitor
+
+__version__ = "0.1.0"
+
+__all__ = ["PFD", "CalibrationRecord", "Monitor", "conformal_threshold"]

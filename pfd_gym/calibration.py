@@ -1,0 +1,114 @@
+"""Split conformal threshold (DESIGN.md section 2, item 8) and the calibration record."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+# Guards ceil() against (N+1)(1-alpha) landing a rounding error above an integer.
+_EPS = 1e-9
+
+
+def conformal_rank(n: int, alpha: float) -> int:
+    """k = ceil((N+1)(1-alpha)), the rank of the threshold among N scores."""
+    if not 0 < alpha < 1:
+        raise ValueError(f"alpha must lie in (0, 1), got {alpha}")
+    return math.ceil((n + 1) * (1 - alpha) - _EPS)
+
+
+def min_calibration_rollouts(alpha: float) -> int:
+    """The smallest N for which split conformal at level alpha has a threshold."""
+    n = 1
+    while conformal_rank(n, alpha) > n:
+        n += 1
+    return n
+
+
+def conformal_threshold(rollout_scores, alpha: float = 0.05) -> float:
+    """delta = the k-th smallest rollout score U_max, k = ceil((N+1)(1-alpha)).
+
+    ``rollout_scores`` are the U_max of N successful in-distribution
+    calibration rollouts.  Raises ``ValueError`` when k > N, naming the
+    minimum N for this alpha (19 for alpha = 0.05).
+    """
+    scores = np.sort(np.asarray(rollout_scores, dtype=float).ravel())
+    if np.isnan(scores).any():
+        raise ValueError("calibration scores contain NaN")
+    n = len(scores)
+    k = conformal_rank(n, alpha)
+    if k > n:
+        raise ValueError(
+            f"{n} calibration rollouts are too few for alpha={alpha}: split conformal needs "
+            f"k = ceil((N+1)(1-alpha)) <= N, i.e. at least {min_calibration_rollouts(alpha)} "
+            f"successful calibration rollouts. Record more rollouts or raise alpha."
+        )
+    return float(scores[k - 1])
+
+
+@dataclass
+class CalibrationRecord:
+    """A threshold together with what it was calibrated for; saved as JSON.
+
+    ``monitor`` is the monitor's ``settings()`` (its name included) and
+    ``policy`` describes the policy (type, checkpoint).  ``check`` refuses a
+    monitor whose calibration-relevant settings differ.
+    """
+
+    threshold: float
+    alpha: float
+    num_rollouts: int
+    monitor: dict[str, Any]
+    policy: dict[str, Any] = field(default_factory=dict)
+    scores: list[float] = field(default_factory=list)
+    version: int = 1
+
+    @classmethod
+    def from_scores(cls, rollout_scores, alpha: float, monitor, policy: dict | None = None):
+        """Calibrate ``monitor`` (an object with ``settings()`` or a settings dict)."""
+        scores = [float(s) for s in np.asarray(rollout_scores, dtype=float).ravel()]
+        settings = monitor if isinstance(monitor, dict) else monitor.settings()
+        return cls(
+            threshold=conformal_threshold(scores, alpha),
+            alpha=alpha,
+            num_rollouts=len(scores),
+            monitor=dict(settings),
+            policy=dict(policy or {}),
+            scores=scores,
+        )
+
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(asdict(self), indent=2, sort_keys=True) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, monitor=None) -> "CalibrationRecord":
+        """Load a record; with ``monitor`` given, also :meth:`check` it."""
+        data = json.loads(Path(path).read_text())
+        missing = {"threshold", "alpha", "num_rollouts", "monitor"} - set(data)
+        if missing:
+            raise ValueError(f"{path} is not a pfd-gym calibration record (missing {sorted(missing)})")
+        record = cls(**data)
+        if monitor is not None:
+            record.check(monitor)
+        return record
+
+    def check(self, monitor) -> None:
+        """Raise ``ValueError`` if ``monitor`` differs in a setting that changes its scores."""
+        current = monitor if isinstance(monitor, dict) else monitor.settings()
+        exempt = set(current.get("calibration_exempt", ())) | set(self.monitor.get("calibration_exempt", ()))
+        exempt.add("calibration_exempt")
+        keys = (set(current) | set(self.monitor)) - exempt
+        diff = {k: (self.monitor.get(k), current.get(k)) for k in sorted(keys) if self.monitor.get(k) != current.get(k)}
+        if diff:
+            lines = ", ".join(f"{k}: calibrated {a!r}, now {b!r}" for k, (a, b) in diff.items())
+            raise ValueError(
+                f"calibration record does not fit this monitor ({lines}); recalibrate with the current "
+                f"settings or build the monitor with the recorded ones"
+            )

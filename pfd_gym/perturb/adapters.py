@@ -1,0 +1,153 @@
+"""How a monitor calls a lerobot policy for action chunks.
+
+Each policy family differs in three ways that matter here: which method
+computes a chunk without touching the action queue, whether (and with what
+shape) it takes generation noise, and whether work before the perturbed layers
+can be shared by all variants.  Chunk calls go through the policy's *class*,
+so that a wrapper that has patched the instance's methods is not re-entered.
+"""
+
+from __future__ import annotations
+
+import inspect
+from contextlib import contextmanager, nullcontext
+
+import torch
+from torch import nn
+
+from .targets import policy_type
+
+
+def batch_size(batch: dict) -> int:
+    """The leading size shared by every tensor of a policy batch."""
+    sizes = {k: v.shape[0] for k, v in batch.items() if isinstance(v, torch.Tensor) and v.ndim > 0}
+    if not sizes:
+        raise ValueError("the batch holds no tensor; pass the pre-processed policy batch (dict of tensors)")
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"batch tensors disagree on the batch size: {sizes}")
+    return next(iter(sizes.values()))
+
+
+def repeat_batch(batch: dict, times: int) -> dict:
+    """K copies of a batch along dim 0, variant-major (copy k holds rows k*B .. k*B+B-1)."""
+    out = {}
+    for key, value in batch.items():
+        if isinstance(value, torch.Tensor) and value.ndim > 0:
+            out[key] = value.repeat(times, *([1] * (value.ndim - 1)))
+        elif isinstance(value, list | tuple) and value and all(isinstance(v, str) for v in value):
+            out[key] = type(value)(list(value) * times)
+        else:
+            out[key] = value
+    return out
+
+
+class PolicyAdapter:
+    """Calls for a generic lerobot-style policy with ``predict_action_chunk``."""
+
+    #: module-name prefixes that run after the fan-out point (see ``shared_prefix``)
+    fanout_prefixes: tuple[str, ...] = ()
+
+    def __init__(self, policy: nn.Module):
+        if not hasattr(type(policy), "predict_action_chunk"):
+            raise TypeError(
+                f"{type(policy).__name__} has no predict_action_chunk(batch); pfd-gym monitors lerobot-style "
+                f"policies that return action chunks of shape (B, H, d)"
+            )
+        self.policy = policy
+
+    @property
+    def stochastic(self) -> bool:
+        return "noise" in inspect.signature(type(self.policy).predict_action_chunk).parameters
+
+    def noise_shape(self, batch: int) -> tuple[int, ...] | None:
+        if not self.stochastic:
+            return None
+        config = self.policy.config
+        return (batch, config.chunk_size, config.max_action_dim)
+
+    def sample_noise(self, batch: int, device) -> torch.Tensor | None:
+        """One z0 drawn exactly as the policy would draw it (same global RNG stream)."""
+        shape = self.noise_shape(batch)
+        if shape is None:
+            return None
+        model = getattr(self.policy, "model", None)
+        if hasattr(model, "sample_noise"):
+            return model.sample_noise(shape, device)
+        return torch.randn(shape, device=device)
+
+    def prepare(self, batch: dict) -> dict:
+        """What ``predict_action_chunk`` does to a batch before the chunk computation."""
+        return batch
+
+    def chunk(self, batch: dict, noise: torch.Tensor | None) -> torch.Tensor:
+        fn = type(self.policy).predict_action_chunk
+        return fn(self.policy, batch, noise=noise) if noise is not None else fn(self.policy, batch)
+
+    def can_share_prefix(self, targets: list[str]) -> bool:
+        return bool(self.fanout_prefixes) and all(t.startswith(self.fanout_prefixes) for t in targets)
+
+    def shared_prefix(self, num_variants: int):
+        """Context in which the unperturbed prefix runs once and is repeated K times."""
+        return nullcontext()
+
+
+class SmolVLAAdapter(PolicyAdapter):
+    """SmolVLA: chunks from ``_get_action_chunk``; the prefix embedding is shared.
+
+    ``select_action`` and ``predict_action_chunk`` both go through
+    ``_get_action_chunk``; calling it on the class avoids re-entering a wrapper
+    that intercepts it on the instance.  ``embed_prefix`` (vision encoder,
+    language embedding, state projection) runs before every perturbed layer of
+    the VLM text model, so with targets there it runs once at batch B and its
+    outputs are repeated K times; the rest runs at batch K*B.
+    """
+
+    fanout_prefixes = ("model.vlm_with_expert.vlm.model.text_model.", "model.vlm_with_expert.lm_expert.")
+
+    @property
+    def stochastic(self) -> bool:
+        return True
+
+    def prepare(self, batch: dict) -> dict:
+        return self.policy._prepare_batch(batch)
+
+    def chunk(self, batch: dict, noise: torch.Tensor | None) -> torch.Tensor:
+        return type(self.policy)._get_action_chunk(self.policy, batch, noise)
+
+    @contextmanager
+    def shared_prefix(self, num_variants: int):
+        model = self.policy.model
+        had_own = "embed_prefix" in vars(model)
+        original = model.embed_prefix
+
+        def embed_prefix_once(*args, **kwargs):
+            embs, pad_masks, att_masks = original(*args, **kwargs)
+            return tuple(t.repeat(num_variants, *([1] * (t.ndim - 1))) for t in (embs, pad_masks, att_masks))
+
+        model.embed_prefix = embed_prefix_once
+        try:
+            yield
+        finally:
+            if had_own:
+                model.embed_prefix = original
+            else:
+                del model.embed_prefix
+
+
+class PiAdapter(PolicyAdapter):
+    """pi0 / pi0.5: ``predict_action_chunk(batch, noise=...)`` forwards noise to ``sample_actions``.
+
+    pi0's action expert reads the state again at every denoising step, so the
+    prefix is not shared; the batch is repeated instead.
+    """
+
+    @property
+    def stochastic(self) -> bool:
+        return True
+
+
+_ADAPTERS = {"smolvla": SmolVLAAdapter, "pi0": PiAdapter, "pi05": PiAdapter}
+
+
+def adapter_for(policy: nn.Module) -> PolicyAdapter:
+    return _ADAPTERS.get(policy_type(policy), PolicyAdapter)(policy)

@@ -1,0 +1,62 @@
+import os
+
+os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing may come from a hub
+os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
+
+import pytest
+import torch
+
+from pfd_gym.policies import make_policy_from_config, make_processors, tiny_act_config, tiny_smolvla_config
+
+
+def _observation(batch: int, seed: int = 0, task: bool = True) -> dict:
+    g = torch.Generator().manual_seed(seed)
+    obs = {
+        "observation.images.top": torch.rand(batch, 3, 64, 64, generator=g),
+        "observation.state": torch.rand(batch, 4, generator=g),
+    }
+    if task:
+        obs["task"] = ["open the drawer", "push the puck to the goal"][:batch] * (batch // 2 + 1)
+        obs["task"] = obs["task"][:batch]
+    return obs
+
+
+def _policy_batch(pre, obs) -> dict:
+    return {k: v for k, v in pre(obs).items() if k.startswith("observation") or k == "task"}
+
+
+@pytest.fixture(scope="session")
+def smolvla():
+    """A tiny random-weight SmolVLA (real lerobot class) and a pre-processed batch of 2."""
+    torch.manual_seed(0)
+    config = tiny_smolvla_config()
+    policy = make_policy_from_config(config)
+    pre, _ = make_processors(config)
+    return policy, _policy_batch(pre, _observation(2))
+
+
+@pytest.fixture(scope="session")
+def act():
+    """A tiny random-weight ACT (deterministic) and a pre-processed batch of 2."""
+    torch.manual_seed(0)
+    config = tiny_act_config()
+    policy = make_policy_from_config(config)
+    pre, _ = make_processors(config)
+    return policy, _policy_batch(pre, _observation(2, task=False))
+
+
+def snapshot(module: torch.nn.Module) -> dict:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def assert_same_weights(module: torch.nn.Module, before: dict) -> None:
+    after = module.state_dict()
+    assert after.keys() == before.keys()
+    for key, value in after.items():
+        assert torch.equal(value, before[key]), f"parameter {key} changed"
+
+
+def hook_count(module: torch.nn.Module) -> int:
+    return sum(
+        len(m._forward_hooks) + len(m._forward_pre_hooks) for m in module.modules()
+    )

@@ -1,0 +1,134 @@
+import pytest
+import torch
+
+from pfd_gym import PFD
+from pfd_gym.scoring import chunk_variance
+
+from conftest import assert_same_weights, hook_count, snapshot
+
+
+def _noise(policy, batch_size=2, seed=0):
+    cfg = policy.config
+    return torch.randn(batch_size, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("mode", ["batched", "sequential"])
+def test_executed_chunk_is_the_unmonitored_chunk(smolvla, mode):
+    policy, batch = smolvla
+    noise = _noise(policy)
+    expected = policy.predict_action_chunk(dict(batch), noise=noise)
+    chunk, u = PFD(policy, sigma=0.5, mode=mode).predict(dict(batch), noise=noise)
+    assert chunk.shape == expected.shape == (2, 10, 4) and u.shape == (2,)
+    assert torch.equal(chunk, expected)
+
+
+def test_executed_chunk_without_noise_follows_the_global_rng(smolvla):
+    """With no noise given, z0 is drawn as the policy draws it: same seed, same chunk."""
+    policy, batch = smolvla
+    torch.manual_seed(3)
+    expected = policy.predict_action_chunk(dict(batch))
+    torch.manual_seed(3)
+    chunk, _ = PFD(policy, sigma=0.5).predict(dict(batch))
+    assert torch.equal(chunk, expected)
+
+
+def test_sigma_zero_gives_zero_and_positive_sigma_gives_positive(smolvla):
+    policy, batch = smolvla
+    noise = _noise(policy)
+    _, u0 = PFD(policy, sigma=0.0).predict(dict(batch), noise=noise)
+    assert torch.equal(u0, torch.zeros(2))
+    _, u = PFD(policy, sigma=0.5).predict(dict(batch), noise=noise)
+    assert (u > 0).all()
+
+
+def test_same_seed_same_score_other_seed_or_episode_other_score(smolvla):
+    policy, batch = smolvla
+    noise = _noise(policy)
+
+    def score(seed, episode=None):
+        pfd = PFD(policy, sigma=0.5, seed=seed)
+        pfd.reset(episode)
+        return pfd.predict(dict(batch), noise=noise)[1]
+
+    assert torch.equal(score(0), score(0))
+    assert not torch.allclose(score(0), score(1))
+    assert not torch.allclose(score(0, episode=0), score(0, episode=1))
+
+
+def test_factors_stay_fixed_within_an_episode_and_change_at_reset(smolvla):
+    policy, batch = smolvla
+    noise = _noise(policy)
+    pfd = PFD(policy, sigma=0.5)
+    pfd.reset()
+    first = pfd.predict(dict(batch), noise=noise)[1]
+    assert torch.equal(first, pfd.predict(dict(batch), noise=noise)[1])
+    pfd.reset()
+    assert not torch.allclose(first, pfd.predict(dict(batch), noise=noise)[1])
+    assert pfd.episode_ == 1
+
+
+@pytest.mark.parametrize("fixture", ["smolvla", "act"])
+def test_batched_equals_sequential(fixture, request):
+    policy, batch = request.getfixturevalue(fixture)
+    noise = _noise(policy) if fixture == "smolvla" else None
+    out = {}
+    for mode in ("batched", "sequential"):
+        pfd = PFD(policy, sigma=0.3, mode=mode, seed=4)
+        out[mode] = pfd.variant_chunks(dict(pfd.adapter.prepare(batch)), noise)
+    torch.testing.assert_close(out["batched"], out["sequential"], rtol=1e-5, atol=1e-6)
+    torch.testing.assert_close(chunk_variance(out["batched"]), chunk_variance(out["sequential"]))
+
+
+def test_act_is_monitored_deterministically(act):
+    policy, batch = act
+    expected = policy.predict_action_chunk(dict(batch))
+    pfd = PFD(policy, sigma=0.05)
+    assert not pfd.adapter.stochastic and pfd.batch_dim == 1
+    chunk, u = pfd.predict(dict(batch))
+    assert torch.equal(chunk, expected) and (u > 0).all()
+    assert torch.equal(u, pfd.predict(dict(batch))[1])
+
+
+@pytest.mark.parametrize("mode", ["batched", "sequential"])
+def test_weights_and_hooks_untouched_after_success_and_after_an_exception(smolvla, mode):
+    policy, batch = smolvla
+    before, hooks = snapshot(policy), hook_count(policy)
+    pfd = PFD(policy, sigma=0.5, mode=mode)
+    pfd.predict(dict(batch), noise=_noise(policy))
+    assert_same_weights(policy, before)
+    assert hook_count(policy) == hooks and "embed_prefix" not in vars(policy.model)
+
+    def explode(*args, **kwargs):
+        raise RuntimeError("boom inside the policy")
+
+    action_out = policy.model.action_out_proj
+    handle = action_out.register_forward_hook(explode)
+    try:
+        with pytest.raises(RuntimeError, match="boom"):
+            pfd.predict(dict(batch), noise=_noise(policy))
+    finally:
+        handle.remove()
+    assert_same_weights(policy, before)
+    assert hook_count(policy) == hooks and "embed_prefix" not in vars(policy.model)
+
+
+def test_memory_is_the_factors_only(smolvla):
+    policy, _ = smolvla
+    pfd = PFD(policy, sigma=0.5, rank=64, num_variants=5)
+    pfd.reset()
+    expected = 0
+    for name in pfd.targets:
+        d_out, d_in = policy.get_submodule(name).weight.shape
+        r = min(64, d_out, d_in)
+        expected += 4 * r * (d_out + d_in) * 4  # K-1 variants, float32
+    assert pfd.extra_bytes == expected
+
+
+def test_bad_arguments_get_clear_errors(smolvla):
+    policy, batch = smolvla
+    with pytest.raises(ValueError, match="num_variants"):
+        PFD(policy, num_variants=1)
+    with pytest.raises(ValueError, match="mode"):
+        PFD(policy, mode="parallel")
+    with pytest.raises(ValueError, match="noise has batch size 3"):
+        PFD(policy).predict(dict(batch), noise=_noise(policy, batch_size=3))
