@@ -59,7 +59,7 @@ def build(kind: str, tmp: str):
     g = torch.Generator().manual_seed(0)
     tokens = torch.randint(10, 60, (1, 8), generator=g)
     batch = {
-        "observation.images.top": torch.rand(1, 3, image, image, generator=g),
+        "observation.image": torch.rand(1, 3, image, image, generator=g),
         "observation.state": torch.rand(1, 4, generator=g),
         "observation.language.tokens": tokens,
         "observation.language.attention_mask": torch.ones_like(tokens, dtype=torch.bool),

@@ -2,7 +2,8 @@
 
 from .calibration import CalibrationRecord, conformal_threshold
 from .monitors import PFD, Monitor
+from .wrapper import PFDMonitorVectorWrapper, PFDMonitorWrapper
 
 __version__ = "0.1.0"
 
-__all__ = ["PFD", "CalibrationRecord", "Monitor", "conformal_threshold"]
+__all__ = ["PFD", "CalibrationRecord", "Monitor", "PFDMonitorVectorWrapper", "PFDMonitorWrapper", "conformal_threshold"]

@@ -50,6 +50,12 @@ def conformal_threshold(rollout_scores, alpha: float = 0.05) -> float:
     return float(scores[k - 1])
 
 
+def settings_for(monitor, window: int) -> dict[str, Any]:
+    """What a threshold depends on: the monitor's settings and the window length T_w."""
+    settings = monitor if isinstance(monitor, dict) else monitor.settings()
+    return {**settings, "window": int(window)}
+
+
 @dataclass
 class CalibrationRecord:
     """A threshold together with what it was calibrated for; saved as JSON.

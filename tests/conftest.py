@@ -12,7 +12,7 @@ from pfd_gym.policies import make_policy_from_config, make_processors, tiny_act_
 def _observation(batch: int, seed: int = 0, task: bool = True) -> dict:
     g = torch.Generator().manual_seed(seed)
     obs = {
-        "observation.images.top": torch.rand(batch, 3, 64, 64, generator=g),
+        "observation.image": torch.rand(batch, 3, 64, 64, generator=g),
         "observation.state": torch.rand(batch, 4, generator=g),
     }
     if task:

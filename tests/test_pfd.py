@@ -13,13 +13,23 @@ def _noise(policy, batch_size=2, seed=0):
 
 
 @pytest.mark.parametrize("mode", ["batched", "sequential"])
-def test_executed_chunk_is_the_unmonitored_chunk(smolvla, mode):
+@pytest.mark.parametrize("size", [1, 2])
+def test_executed_chunk_is_the_unmonitored_chunk_bit_for_bit(smolvla, mode, size):
     policy, batch = smolvla
-    noise = _noise(policy)
+    batch = {k: v[:size] for k, v in batch.items()}
+    noise = _noise(policy, batch_size=size)
     expected = policy.predict_action_chunk(dict(batch), noise=noise)
     chunk, u = PFD(policy, sigma=0.5, mode=mode).predict(dict(batch), noise=noise)
-    assert chunk.shape == expected.shape == (2, 10, 4) and u.shape == (2,)
+    assert chunk.shape == expected.shape == (size, 10, 4) and u.shape == (size,)
     assert torch.equal(chunk, expected)
+
+
+def test_all_variants_in_one_pass_match_up_to_rounding(smolvla):
+    policy, batch = smolvla
+    noise = _noise(policy)
+    exact = PFD(policy, sigma=0.5).variant_chunks(dict(batch), noise)
+    one_pass = PFD(policy, sigma=0.5, exact_base=False).variant_chunks(dict(batch), noise)
+    torch.testing.assert_close(one_pass, exact, rtol=1e-5, atol=1e-6)
 
 
 def test_executed_chunk_without_noise_follows_the_global_rng(smolvla):
@@ -72,11 +82,12 @@ def test_batched_equals_sequential(fixture, request):
     policy, batch = request.getfixturevalue(fixture)
     noise = _noise(policy) if fixture == "smolvla" else None
     out = {}
-    for mode in ("batched", "sequential"):
-        pfd = PFD(policy, sigma=0.3, mode=mode, seed=4)
-        out[mode] = pfd.variant_chunks(dict(pfd.adapter.prepare(batch)), noise)
-    torch.testing.assert_close(out["batched"], out["sequential"], rtol=1e-5, atol=1e-6)
-    torch.testing.assert_close(chunk_variance(out["batched"]), chunk_variance(out["sequential"]))
+    for mode, exact in (("batched", True), ("batched", False), ("sequential", True)):
+        pfd = PFD(policy, sigma=0.3, mode=mode, seed=4, exact_base=exact)
+        out[mode, exact] = pfd.variant_chunks(dict(pfd.adapter.prepare(batch)), noise)
+    for key in [("batched", True), ("batched", False)]:
+        torch.testing.assert_close(out[key], out["sequential", True], rtol=1e-5, atol=1e-6)
+        torch.testing.assert_close(chunk_variance(out[key]), chunk_variance(out["sequential", True]))
 
 
 def test_act_is_monitored_deterministically(act):
@@ -132,3 +143,26 @@ def test_bad_arguments_get_clear_errors(smolvla):
         PFD(policy, mode="parallel")
     with pytest.raises(ValueError, match="noise has batch size 3"):
         PFD(policy).predict(dict(batch), noise=_noise(policy, batch_size=3))
+
+
+def test_per_entry_episodes_match_single_stream_episodes(smolvla):
+    """Entry i of a batch with its own episode scores as a batch of one in that episode."""
+    policy, batch = smolvla
+    noise = _noise(policy)
+    pfd = PFD(policy, sigma=0.5, seed=2)
+    pfd.reset(seed=10, num_entries=2)  # entries get episodes 10 and 11
+    assert pfd.episodes_ == [10, 11]
+    u = pfd.predict(dict(batch), noise=noise)[1]
+    for i in range(2):
+        single = PFD(policy, sigma=0.5, seed=2)
+        single.reset(seed=10 + i)
+        one = {k: (v[i : i + 1] if isinstance(v, torch.Tensor) else v[i : i + 1]) for k, v in batch.items()}
+        torch.testing.assert_close(single.predict(one, noise=noise[i : i + 1])[1], u[i : i + 1])
+    # resetting one entry leaves the other's factors alone
+    pfd.reset(entries=[1])
+    assert pfd.episodes_[0] == 10 and pfd.episodes_[1] == 12
+    u2 = pfd.predict(dict(batch), noise=noise)[1]
+    assert u2[0] == u[0] and u2[1] != u[1]
+    with pytest.raises(ValueError, match="reset\\(num_entries=2\\)"):
+        pfd.reset(num_entries=3)
+        pfd.predict(dict(batch), noise=noise)

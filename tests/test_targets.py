@@ -73,4 +73,4 @@ def test_pi_presets_resolve_on_the_real_module_tree(kind):
     pfd.reset()
     first = pfd.factors_[pfd.targets[0]]
     d_out, d_in = policy.get_submodule(pfd.targets[0]).weight.shape
-    assert first.A.shape == (4, d_out, 64) and first.B.shape == (4, d_in, 64)
+    assert first.A.shape == (4, 1, d_out, 64) and first.B.shape == (4, 1, d_in, 64)

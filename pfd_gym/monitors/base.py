@@ -8,6 +8,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from ..perturb.adapters import adapter_for
 from ..perturb.targets import policy_type
 
 
@@ -39,13 +40,20 @@ class Monitor(ABC):
 
     def __init__(self, policy: nn.Module):
         self.policy = policy
+        self.adapter = adapter_for(policy)
 
     def reset(self, seed: int | None = None) -> None:
         """Start a new episode."""
 
-    @abstractmethod
+    @torch.no_grad()
     def predict(self, batch: dict, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(executed chunk (B, H, d), raw score u_t (B,))."""
+        """(executed chunk (B, H, d), raw score u_t (B,)) for a pre-processed policy batch."""
+        self.policy.eval()
+        return self.predict_prepared(self.adapter.prepare(batch), noise)
+
+    @abstractmethod
+    def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """As :meth:`predict`, for a batch the policy has already prepared (the wrapper's entry point)."""
 
     def fit(self, reference) -> "Monitor":
         return self

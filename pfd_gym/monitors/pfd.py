@@ -7,8 +7,8 @@ from contextlib import nullcontext
 import torch
 from torch import nn
 
-from ..perturb.adapters import adapter_for, batch_size, repeat_batch
-from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed
+from ..perturb.adapters import batch_size, repeat_batch
+from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed, sample_factors
 from ..perturb.targets import PRESETS, policy_type, resolve_targets
 from ..scoring import chunk_variance
 from .base import Monitor
@@ -33,8 +33,14 @@ class PFD(Monitor):
         targets: ``"auto"`` (preset of the policy type) or glob pattern(s)
             over ``nn.Linear`` module names.
         seed: factors of episode e come from (seed, e); reproducible.
-        mode: ``"batched"`` (one pass, variants along the batch axis) or
+        mode: ``"batched"`` (variants along the batch axis) or
             ``"sequential"`` (K passes).
+        exact_base: in batched mode, run variant 0 as its own pass at batch B
+            -- the very computation of the unmonitored policy, so the executed
+            chunk is bit for bit the unmonitored one -- and the K-1 perturbed
+            variants in one pass.  ``False`` puts all K in one pass; the
+            executed chunk then equals the unmonitored one up to float
+            rounding (batch size changes the order of BLAS reductions).
         batch_dim: batch axis inside the target layers (``None``: the
             preset's, else 0; ACT's sequence-first layers use 1).
 
@@ -45,6 +51,7 @@ class PFD(Monitor):
     """
 
     name = "pfd"
+    calibration_exempt = ("seed", "mode", "exact_base")
 
     def __init__(
         self,
@@ -56,6 +63,7 @@ class PFD(Monitor):
         seed: int = 0,
         mode: str = "batched",
         batch_dim: int | None = None,
+        exact_base: bool = True,
     ):
         super().__init__(policy)
         if num_variants < 2:
@@ -78,12 +86,13 @@ class PFD(Monitor):
         self.targets = resolve_targets(policy, targets)
         self.seed = int(seed)
         self.mode = mode
+        self.exact_base = bool(exact_base)
         if batch_dim is None:
             batch_dim = preset.batch_dim if (preset is not None and targets == "auto") else 0
         self.batch_dim = int(batch_dim)
-        self.adapter = adapter_for(policy)
-        self.factors_: dict[str, LowRankFactors] | None = None
-        self.episode_: int | None = None
+        self.episodes_: list[int] | None = None
+        self._entry_factors: list[dict] = []
+        self._stacked: dict[str, LowRankFactors] | None = None
         self._next_episode = 0
 
     def _params(self):
@@ -94,20 +103,65 @@ class PFD(Monitor):
             "targets": list(self.targets),
             "seed": self.seed,
             "mode": self.mode,
+            "exact_base": self.exact_base,
         }
 
-    def reset(self, seed: int | None = None) -> None:
-        """Draw new factors for a new episode (episode ``seed`` if given, else the next one)."""
-        if seed is not None:
-            self._next_episode = int(seed)
-        self.episode_ = self._next_episode
-        self._next_episode += 1
-        generator = episode_generator(self.seed, self.episode_)
+    def reset(self, seed=None, *, entries=None, num_entries: int | None = None) -> None:
+        """Start new episodes: draw new factors, fixed until the next reset.
+
+        ``seed`` (int) names the episode, so ``reset(seed=s)`` always draws
+        the same factors; without it the next episode number is used.  For a
+        batch of independent episodes (a vector env), ``num_entries`` sets
+        how many entries hold their own factors and ``entries`` resets only
+        those indices; entry j of a reset gets episode ``seed + j`` (or
+        ``seed[j]`` for a list), as Gymnasium seeds sub-envs.
+        """
+        if num_entries is not None:
+            if num_entries < 1:
+                raise ValueError(f"num_entries must be >= 1, got {num_entries}")
+            if entries is not None and num_entries != len(self._entry_factors):
+                raise ValueError("pass num_entries without entries to resize the set of entries")
+            self._entry_factors = [{} for _ in range(num_entries)]
+            self.episodes_ = [-1] * num_entries
+        elif not self._entry_factors:
+            self._entry_factors = [{}]
+            self.episodes_ = [-1]
+        indices = list(range(len(self._entry_factors))) if entries is None else [int(i) for i in entries]
+        if isinstance(seed, int) or seed is None:
+            seeds = [None if seed is None else seed + j for j in range(len(indices))]
+        else:
+            seeds = list(seed)
+            if len(seeds) != len(indices):
+                raise ValueError(f"{len(seeds)} seeds for {len(indices)} entries")
         modules = dict(self.policy.named_modules())
-        self.factors_ = {
-            name: LowRankFactors.sample(modules[name], self.num_variants - 1, self.rank, self.sigma, generator)
-            for name in self.targets
-        }
+        for i, s in zip(indices, seeds):
+            if not 0 <= i < len(self._entry_factors):
+                raise IndexError(f"entry {i} out of range for {len(self._entry_factors)} entries")
+            episode = self._next_episode if s is None else int(s)
+            self._next_episode = max(self._next_episode, episode) + 1
+            generator = episode_generator(self.seed, episode)
+            self._entry_factors[i] = {
+                name: sample_factors(modules[name], self.num_variants - 1, self.rank, self.sigma, generator)
+                for name in self.targets
+            }
+            self.episodes_[i] = episode
+        self._stacked = None
+
+    @property
+    def episode_(self) -> int | None:
+        """The episode number of entry 0 (``None`` before the first reset)."""
+        return self.episodes_[0] if self.episodes_ else None
+
+    @property
+    def factors_(self) -> dict[str, LowRankFactors] | None:
+        """Per target, the factors of every entry stacked along axis 1."""
+        if not self._entry_factors:
+            return None
+        if self._stacked is None:
+            self._stacked = {
+                name: LowRankFactors.stack([entry[name] for entry in self._entry_factors]) for name in self.targets
+            }
+        return self._stacked
 
     @property
     def extra_bytes(self) -> int:
@@ -115,23 +169,23 @@ class PFD(Monitor):
         return sum(f.nbytes for f in (self.factors_ or {}).values())
 
     @torch.no_grad()
-    def predict(self, batch: dict, noise: torch.Tensor | None = None):
-        """Run all K variants; return (variant 0's chunk (B, H, d), u_t (B,))."""
-        self.policy.eval()
-        return self.predict_prepared(self.adapter.prepare(batch), noise)
-
-    @torch.no_grad()
     def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
-        """As :meth:`predict`, for a batch the policy has already prepared (used by the wrapper)."""
+        """Run all K variants; return (variant 0's chunk (B, H, d), u_t (B,))."""
         chunks = self.variant_chunks(batch, noise)
         return chunks[0], chunk_variance(chunks.float())
 
     @torch.no_grad()
     def variant_chunks(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The K variants' chunks, shape (K, B, H, d), all on the same noise."""
-        if self.factors_ is None:
+        if not self._entry_factors:
             self.reset()
         B = batch_size(batch)
+        E = len(self._entry_factors)
+        if E not in (1, B):
+            raise ValueError(
+                f"the monitor holds episodes for {E} entries but the batch has {B}; "
+                f"call reset(num_entries={B}) (one episode per batch entry) or reset(num_entries=1)"
+            )
         K = self.num_variants
         if noise is None:
             device = next(self.policy.parameters()).device
@@ -139,17 +193,22 @@ class PFD(Monitor):
         elif noise.shape[0] != B:
             raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
         if self.mode == "sequential":
-            chunks = []
-            for k in range(K):
-                with perturbed(self.policy, self.factors_, num_variants=K, variant=k):
-                    chunks.append(self.adapter.chunk(dict(batch), noise))
-            return torch.stack(chunks)
+            passes = [range(k, k + 1) for k in range(K)]
+        elif self.exact_base:
+            passes = [range(0, 1), range(1, K)]
+        else:
+            passes = [range(0, K)]
         share = self.adapter.can_share_prefix(self.targets)
-        inputs = batch if share else repeat_batch(batch, K)
-        noise_k = None if noise is None else noise.repeat(K, *([1] * (noise.ndim - 1)))
-        fanout = self.adapter.shared_prefix(K) if share else nullcontext()
-        with fanout, perturbed(self.policy, self.factors_, num_variants=K, batch_dim=self.batch_dim):
-            chunk = self.adapter.chunk(dict(inputs), noise_k)
-        if chunk.shape[0] != K * B:
-            raise RuntimeError(f"policy returned {chunk.shape[0]} chunks for {K} variants x {B} entries")
-        return chunk.reshape(K, B, *chunk.shape[1:])
+        cache: dict = {}
+        chunks = []
+        for variants in passes:
+            V = len(variants)
+            inputs = batch if (share or V == 1) else repeat_batch(batch, V)
+            noise_v = noise if noise is None or V == 1 else noise.repeat(V, *([1] * (noise.ndim - 1)))
+            prefix = self.adapter.shared_prefix(V, cache) if share else nullcontext()
+            with prefix, perturbed(self.policy, self.factors_, variants, batch_dim=self.batch_dim):
+                chunk = self.adapter.chunk(dict(inputs), noise_v)
+            if chunk.shape[0] != V * B:
+                raise RuntimeError(f"policy returned {chunk.shape[0]} chunks for {V} variants x {B} entries")
+            chunks.append(chunk.reshape(V, B, *chunk.shape[1:]))
+        return torch.cat(chunks)

@@ -46,6 +46,8 @@ class PolicyAdapter:
 
     #: module-name prefixes that run after the fan-out point (see ``shared_prefix``)
     fanout_prefixes: tuple[str, ...] = ()
+    #: the policy method that computes one chunk; a wrapper intercepts it on the instance
+    chunk_method: str = "predict_action_chunk"
 
     def __init__(self, policy: nn.Module):
         if not hasattr(type(policy), "predict_action_chunk"):
@@ -86,8 +88,8 @@ class PolicyAdapter:
     def can_share_prefix(self, targets: list[str]) -> bool:
         return bool(self.fanout_prefixes) and all(t.startswith(self.fanout_prefixes) for t in targets)
 
-    def shared_prefix(self, num_variants: int):
-        """Context in which the unperturbed prefix runs once and is repeated K times."""
+    def shared_prefix(self, copies: int, cache: dict):
+        """Context in which the unperturbed prefix runs once per batch and is repeated ``copies`` times."""
         return nullcontext()
 
 
@@ -99,10 +101,12 @@ class SmolVLAAdapter(PolicyAdapter):
     that intercepts it on the instance.  ``embed_prefix`` (vision encoder,
     language embedding, state projection) runs before every perturbed layer of
     the VLM text model, so with targets there it runs once at batch B and its
-    outputs are repeated K times; the rest runs at batch K*B.
+    outputs are repeated for every variant of a pass; the rest runs at batch
+    (variants in the pass) * B.
     """
 
     fanout_prefixes = ("model.vlm_with_expert.vlm.model.text_model.", "model.vlm_with_expert.lm_expert.")
+    chunk_method = "_get_action_chunk"
 
     @property
     def stochastic(self) -> bool:
@@ -115,16 +119,20 @@ class SmolVLAAdapter(PolicyAdapter):
         return type(self.policy)._get_action_chunk(self.policy, batch, noise)
 
     @contextmanager
-    def shared_prefix(self, num_variants: int):
+    def shared_prefix(self, copies: int, cache: dict):
+        """The first pass computes ``embed_prefix`` and keeps it in ``cache``; later passes reuse it."""
         model = self.policy.model
         had_own = "embed_prefix" in vars(model)
         original = model.embed_prefix
 
-        def embed_prefix_once(*args, **kwargs):
-            embs, pad_masks, att_masks = original(*args, **kwargs)
-            return tuple(t.repeat(num_variants, *([1] * (t.ndim - 1))) for t in (embs, pad_masks, att_masks))
+        def embed_prefix_shared(*args, **kwargs):
+            if "prefix" not in cache:
+                cache["prefix"] = original(*args, **kwargs)
+            if copies == 1:
+                return cache["prefix"]
+            return tuple(t.repeat(copies, *([1] * (t.ndim - 1))) for t in cache["prefix"])
 
-        model.embed_prefix = embed_prefix_once
+        model.embed_prefix = embed_prefix_shared
         try:
             yield
         finally:

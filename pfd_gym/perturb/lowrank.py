@@ -6,6 +6,10 @@ B_k: d_in x r, entries N(0, 1)).  dW_k is never formed and W0 is never written:
 a forward hook adds ``sigma / sqrt(d_in) * (x @ B_k) @ A_k.T`` to the output, the
 way peft's LoRA layers add their path beside a frozen base weight.  Variant 0 is
 the unperturbed base policy and gets no path.
+
+Factors carry an *entry* axis E: each entry of a batch (one sub-env of a
+vector env) has the factors of its own episode.  E = 1 shares one set of
+factors across the whole batch.
 """
 
 from __future__ import annotations
@@ -25,103 +29,113 @@ def episode_generator(seed: int, episode: int) -> torch.Generator:
     return torch.Generator().manual_seed(int(entropy.generate_state(1, dtype=np.uint64)[0] >> 1))
 
 
+def sample_factors(
+    layer: nn.Linear, num_perturbed: int, rank: int, sigma: float, generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """One episode's (A, B) for one layer: A (K-1, d_out, r) scaled by sigma/sqrt(d_in), B (K-1, d_in, r)."""
+    d_out, d_in = layer.weight.shape
+    r = min(rank, d_out, d_in)
+    # Drawn on the CPU in float32 so that factors do not depend on the device.
+    A = torch.randn(num_perturbed, d_out, r, generator=generator) * (sigma / math.sqrt(d_in))
+    B = torch.randn(num_perturbed, d_in, r, generator=generator)
+    w = layer.weight
+    return A.to(device=w.device, dtype=w.dtype), B.to(device=w.device, dtype=w.dtype)
+
+
 @dataclass
 class LowRankFactors:
-    """Factors of the K-1 perturbed variants for one target layer.
+    """Factors of the K-1 perturbed variants of one target layer for E entries.
 
-    ``A`` (K-1, d_out, r) already carries the scale sigma / sqrt(d_in);
-    ``B`` is (K-1, d_in, r).
+    ``A`` is (K-1, E, d_out, r) and already carries sigma / sqrt(d_in);
+    ``B`` is (K-1, E, d_in, r).
     """
 
     A: torch.Tensor
     B: torch.Tensor
 
     @classmethod
-    def sample(
-        cls,
-        layer: nn.Linear,
-        num_perturbed: int,
-        rank: int,
-        sigma: float,
-        generator: torch.Generator,
-    ) -> "LowRankFactors":
-        d_out, d_in = layer.weight.shape
-        r = min(rank, d_out, d_in)
-        # Drawn on the CPU in float32 so that factors do not depend on the device.
-        A = torch.randn(num_perturbed, d_out, r, generator=generator)
-        B = torch.randn(num_perturbed, d_in, r, generator=generator)
-        A = A * (sigma / math.sqrt(d_in))
-        w = layer.weight
-        return cls(A=A.to(device=w.device, dtype=w.dtype), B=B.to(device=w.device, dtype=w.dtype))
+    def stack(cls, per_entry: list[tuple[torch.Tensor, torch.Tensor]]) -> "LowRankFactors":
+        return cls(A=torch.stack([a for a, _ in per_entry], dim=1), B=torch.stack([b for _, b in per_entry], dim=1))
+
+    @property
+    def num_entries(self) -> int:
+        return self.A.shape[1]
 
     @property
     def nbytes(self) -> int:
         return self.A.numel() * self.A.element_size() + self.B.numel() * self.B.element_size()
 
-    def delta(self, x: torch.Tensor, variants: slice | int) -> torch.Tensor:
-        """Low-rank path (x @ B_k) @ A_k.T; x is (V, N, d_in) for a slice, (..., d_in) for one k."""
-        if isinstance(variants, int):
-            return (x @ self.B[variants].to(x.dtype)) @ self.A[variants].to(x.dtype).T
-        B, A = self.B[variants].to(x.dtype), self.A[variants].to(x.dtype)
-        return torch.bmm(torch.bmm(x, B), A.transpose(1, 2))
+    def delta(self, x: torch.Tensor, variants: slice) -> torch.Tensor:
+        """Low-rank path for x of shape (V, E, N, d_in) -> (V, E, N, d_out)."""
+        A, B = self.A[variants].to(x.dtype), self.B[variants].to(x.dtype)
+        V, E, N, d_in = x.shape
+        flat = x.reshape(V * E, N, d_in)
+        B = B.reshape(V * E, d_in, B.shape[-1])
+        A = A.reshape(V * E, A.shape[-2], A.shape[-1])
+        out = torch.bmm(torch.bmm(flat, B), A.transpose(1, 2))
+        return out.reshape(V, E, N, -1)
 
 
-def _batched_hook(factors: LowRankFactors, num_variants: int, batch_dim: int, name: str):
-    """Hook for K variants riding along the batch axis, variant-major (k * B + b)."""
+def _split(t: torch.Tensor, batch_dim: int, groups: tuple[int, ...]) -> tuple[torch.Tensor, torch.Size]:
+    """Move the batch axis first and split it (variant-major) into ``groups``; flatten the rest."""
+    moved = t.movedim(batch_dim, 0)
+    return moved.reshape(*groups, -1, moved.shape[-1]), moved.shape
+
+
+def _entries(factors: LowRankFactors, rows: int, name: str) -> int:
+    E = factors.num_entries
+    if E != 1 and rows % E:
+        raise RuntimeError(
+            f"PFD target {name!r}: the monitor holds factors for {E} entries but the layer sees a batch of "
+            f"{rows}; reset the monitor with num_entries equal to the batch size"
+        )
+    return E
+
+
+def _variants_hook(factors: LowRankFactors, variants: range, batch_dim: int, name: str):
+    """Hook for the variants in ``variants`` riding along the batch axis, variant-major.
+
+    Group g of the batch axis is variant ``variants[g]``; variant 0 gets no
+    path, variant k >= 1 gets factors k-1.
+    """
+    groups = len(variants)
+    skip = 1 if variants.start == 0 else 0  # variant 0 rides along unperturbed
+    first = variants.start + skip - 1
 
     def hook(module, args, output):
-        x = args[0]
-        size = x.shape[batch_dim]
-        if size % num_variants:
+        size = args[0].shape[batch_dim]
+        if size % groups:
             raise RuntimeError(
                 f"PFD target {name!r} saw {size} entries along its batch axis (dim {batch_dim}), which is not "
-                f"a multiple of num_variants={num_variants}; the layer probably lays out its batch on another "
-                f"axis (pass batch_dim=...) or runs before the point where variants split"
+                f"a multiple of the {groups} variants in this pass; the layer probably lays out its batch on "
+                f"another axis (pass batch_dim=...) or runs before the point where variants split"
             )
-        xs = x.movedim(batch_dim, 0)
-        out = output.movedim(batch_dim, 0)
-        shape = out.shape
-        xs = xs.reshape(num_variants, -1, xs.shape[-1])
-        out = out.reshape(num_variants, -1, out.shape[-1])
-        delta = factors.delta(xs[1:], slice(None))
-        out = torch.cat([out[:1], out[1:] + delta.to(out.dtype)], dim=0)
+        E = _entries(factors, size // groups, name)
+        x, _ = _split(args[0], batch_dim, (groups, E))
+        out, shape = _split(output, batch_dim, (groups, E))
+        delta = factors.delta(x[skip:], slice(first, first + groups - skip)).to(out.dtype)
+        out = torch.cat([out[:skip], out[skip:] + delta], dim=0) if skip else out + delta
         return out.reshape(shape).movedim(0, batch_dim)
 
     return hook
 
 
-def _single_variant_hook(factors: LowRankFactors, variant: int):
-    def hook(module, args, output):
-        return output + factors.delta(args[0], variant - 1).to(output.dtype)
-
-    return hook
-
-
 @contextmanager
-def perturbed(
-    model: nn.Module,
-    factors: dict[str, LowRankFactors],
-    *,
-    num_variants: int,
-    batch_dim: int = 0,
-    variant: int | None = None,
-):
+def perturbed(model: nn.Module, factors: dict[str, LowRankFactors], variants: range, *, batch_dim: int = 0):
     """Attach the low-rank paths for the duration of the block, then remove them.
 
-    ``variant=None``: all K variants ride along the batch axis (variant-major),
-    variant 0 unperturbed.  ``variant=k``: the whole batch is variant k (the
-    sequential fallback).  Hooks are removed even when the block raises.
+    The batch axis of the block's forward pass holds the variants
+    ``variants`` (a range of variant indices), variant-major: ``range(K)`` is
+    all K in one pass, ``range(1, K)`` the perturbed ones, ``range(k, k + 1)``
+    one variant (the sequential fallback).  Hooks are removed even when the
+    block raises.
     """
     modules = dict(model.named_modules())
     handles = []
     try:
-        if variant != 0:
+        if not (len(variants) == 1 and variants.start == 0):
             for name, f in factors.items():
-                if variant is None:
-                    hook = _batched_hook(f, num_variants, batch_dim, name)
-                else:
-                    hook = _single_variant_hook(f, variant)
-                handles.append(modules[name].register_forward_hook(hook))
+                handles.append(modules[name].register_forward_hook(_variants_hook(f, variants, batch_dim, name)))
         yield
     finally:
         for handle in handles:

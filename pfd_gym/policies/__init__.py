@@ -8,6 +8,7 @@ from .factory import (
     make_processors,
     tiny_act_config,
     tiny_smolvla_config,
+    to_policy_batch,
 )
 
 __all__ = [
@@ -18,4 +19,5 @@ __all__ = [
     "make_processors",
     "tiny_act_config",
     "tiny_smolvla_config",
+    "to_policy_batch",
 ]

@@ -9,7 +9,7 @@ from lerobot.configs import FeatureType, PolicyFeature
 #: the small SmolVLM backbone (config, tokenizer, processor) shipped with pfd-gym
 TINY_VLM_DIR = Path(__file__).resolve().parents[1] / "assets" / "tiny_smolvlm"
 
-IMAGE_KEY = "observation.images.top"
+IMAGE_KEY = "observation.image"  # lerobot's key for a single "pixels" camera
 STATE_KEY = "observation.state"
 
 
@@ -98,3 +98,19 @@ def make_processors(config, dataset_stats=None):
     from lerobot.policies.factory import make_pre_post_processors
 
     return make_pre_post_processors(config, dataset_stats=dataset_stats)
+
+
+def to_policy_batch(observation: dict, preprocessor, task: str | list[str] | None = None) -> dict:
+    """A Gymnasium observation (single or vector, lerobot-style keys) -> the policy's input batch.
+
+    lerobot's own ``preprocess_observation`` maps ``pixels``/``agent_pos`` to
+    ``observation.image``/``observation.state``; the policy's pre-processor
+    then normalises, tokenises ``task`` and adds what the policy needs.
+    """
+    from lerobot.envs.utils import preprocess_observation
+
+    batch = preprocess_observation(observation)
+    if task is not None:
+        size = next(iter(batch.values())).shape[0]
+        batch["task"] = [task] * size if isinstance(task, str) else list(task)
+    return preprocessor(batch)

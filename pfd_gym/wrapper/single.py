@@ -1,0 +1,144 @@
+"""PFDMonitorWrapper: the monitor's score and alarm in a Gymnasium env's ``info``."""
+
+from __future__ import annotations
+
+import math
+import weakref
+from typing import Any
+
+import gymnasium as gym
+from torch import nn
+
+from ..metrics import first_alarm
+from ..monitors import Monitor
+from ..scoring import RunningWindow
+from .tap import PolicyTap, build_monitor, resolve_threshold
+
+
+def is_vector_env(env) -> bool:
+    return isinstance(env, gym.vector.VectorEnv) or hasattr(env, "num_envs")
+
+
+class PFDMonitorWrapper(gym.Wrapper):
+    """Reports a failure monitor's score and alarm in ``info`` at every step.
+
+    The wrapper attaches the monitor to the policy's chunk computation, so the
+    user's own loop stays as it is: ``policy.select_action`` returns the base
+    policy's actions, unchanged, and each new chunk yields one raw score u_t.
+    ``close()`` (or garbage collection of the wrapper) gives the policy back
+    exactly as it was.
+
+    ``info`` keys, prefixed by the monitor's name (``pfd_`` for PFD):
+
+    - ``pfd_score``: U_t, the windowed score after the latest inference
+    - ``pfd_raw_score``: u_t of the latest inference
+    - ``pfd_alarm``: ``pfd_score > pfd_threshold``
+    - ``pfd_threshold``: the threshold (``inf`` without one)
+    - ``pfd_inference``: t, the 1-based index of the latest inference (0 before the first)
+    - ``pfd_terminated``: whether this step ended the episode because of the alarm
+    - ``pfd_episode`` (only on the last step of an episode): ``score_trace`` (U_t per
+      inference), ``raw_score_trace``, ``max_score`` (U_max), ``first_alarm`` (1-based or None)
+
+    Args:
+        env: any Gymnasium env (a vector env needs :class:`PFDMonitorVectorWrapper`).
+        policy: the lerobot policy that drives it.
+        monitor: a pfd-gym monitor of ``policy``; ``None`` builds PFD with the preset defaults.
+        threshold: a float, a :class:`~pfd_gym.CalibrationRecord` or a path to one.
+        terminate_on_alarm: end the episode (``terminated=True``) on the first alarm.
+        window: T_w, the number of inferences U_t averages over.
+
+    Example:
+        >>> import gymnasium as gym
+        >>> from pfd_gym import PFDMonitorWrapper
+        >>> env = PFDMonitorWrapper(gym.make("pfd_gym/MetaWorld-v0"), policy, threshold=0.02)  # doctest: +SKIP
+        >>> obs, info = env.reset(seed=0)  # doctest: +SKIP
+        >>> action = policy.select_action(to_batch(obs))  # doctest: +SKIP
+        >>> obs, reward, terminated, truncated, info = env.step(action)  # doctest: +SKIP
+        >>> info["pfd_score"], info["pfd_alarm"]  # doctest: +SKIP
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        policy: nn.Module,
+        monitor: Monitor | None = None,
+        threshold=None,
+        terminate_on_alarm: bool = False,
+        window: int = 5,
+    ):
+        if is_vector_env(env):
+            raise TypeError(
+                "PFDMonitorWrapper wraps a single env; for a vector env use "
+                "pfd_gym.PFDMonitorVectorWrapper(env, policy, ...)"
+            )
+        super().__init__(env)
+        self.policy = policy
+        self.monitor = build_monitor(policy, monitor)
+        self.prefix = f"{self.monitor.name}_"
+        self.window = RunningWindow(window)
+        self.threshold = resolve_threshold(threshold, self.monitor, window)
+        self.terminate_on_alarm = bool(terminate_on_alarm)
+        self._tap = PolicyTap(policy, self.monitor)
+        self._tap.attach()
+        self._finalizer = weakref.finalize(self, self._tap.detach)
+        self._new_episode()
+
+    def _new_episode(self) -> None:
+        self.window.reset()
+        self._tap.take()  # inferences on the previous episode's last observation
+        self._first_alarm: int | None = None
+
+    def _keys(self, terminated_by_alarm: bool = False) -> dict[str, Any]:
+        p = self.prefix
+        score = self.window.trace[-1] if self.window.trace else 0.0
+        return {
+            f"{p}score": score,
+            f"{p}raw_score": self.window.raw[-1] if self.window.raw else 0.0,
+            f"{p}alarm": bool(score > self.threshold),
+            f"{p}threshold": self.threshold,
+            f"{p}inference": len(self.window.trace),
+            f"{p}terminated": terminated_by_alarm,
+        }
+
+    def episode_summary(self) -> dict[str, Any]:
+        """The current episode's score trace, U_max and first alarm."""
+        trace = list(self.window.trace)
+        return {
+            "score_trace": trace,
+            "raw_score_trace": list(self.window.raw),
+            "max_score": max(trace) if trace else math.nan,
+            "first_alarm": first_alarm(trace, self.threshold),
+        }
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self.monitor.reset(seed=seed)
+        self._new_episode()
+        return obs, {**info, **self._keys()}
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        for u in self._tap.take():
+            if u.shape != (1,):
+                raise ValueError(
+                    f"the policy ran on a batch of {u.shape[0]} observations, but a single env has one; "
+                    f"use PFDMonitorVectorWrapper for a vector env"
+                )
+            self.window.push(float(u[0]))
+        keys = self._keys()
+        stop = False
+        if keys[f"{self.prefix}alarm"] and self._first_alarm is None:
+            self._first_alarm = keys[f"{self.prefix}inference"]
+            stop = self.terminate_on_alarm
+        if stop and not terminated:
+            terminated = True
+            keys[f"{self.prefix}terminated"] = True
+        info = {**info, **keys}
+        if terminated or truncated:
+            info[f"{self.prefix}episode"] = self.episode_summary()
+        return obs, reward, terminated, truncated, info
+
+    def close(self):
+        """Give the policy back as it was, then close the env."""
+        self._finalizer()
+        super().close()

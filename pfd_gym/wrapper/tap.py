@@ -1,0 +1,107 @@
+"""Route a policy's chunk computation through a monitor, and give it back intact."""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+from torch import nn
+
+from ..calibration import CalibrationRecord, settings_for
+from ..monitors import PFD, Monitor
+
+
+class PolicyTap:
+    """Intercepts the policy's chunk method on the instance while attached.
+
+    lerobot policies compute a chunk in ``predict_action_chunk`` (SmolVLA in
+    ``_get_action_chunk``, which its ``select_action`` calls directly).  The
+    tap replaces that method on the instance by one that asks the monitor,
+    returns the monitor's executed chunk (the base policy's, unchanged) and
+    keeps the raw score.  The user's own loop is left as it is.
+    """
+
+    def __init__(self, policy: nn.Module, monitor: Monitor):
+        self.policy = policy
+        self.monitor = monitor
+        self.method = monitor.adapter.chunk_method
+        self.pending: list[np.ndarray] = []
+        self._saved = None
+        self._had_own = False
+        self.attached = False
+
+    def attach(self) -> None:
+        current = getattr(self.policy, "_pfd_tap", None)
+        if current is not None and current is not self:
+            raise RuntimeError(
+                f"{type(self.policy).__name__} is already monitored by another wrapper; close() that wrapper first"
+            )
+        if self.attached:
+            return
+        self._had_own = self.method in vars(self.policy)
+        self._saved = vars(self.policy).get(self.method)
+
+        def monitored_chunk(batch, noise=None, **kwargs):
+            unsupported = {k: v for k, v in kwargs.items() if v is not None}
+            if unsupported:
+                raise NotImplementedError(
+                    f"monitoring does not support {sorted(unsupported)} (e.g. real-time chunking); "
+                    f"call the policy without them"
+                )
+            chunk, u = self.monitor.predict_prepared(batch, noise)
+            self.pending.append(u.detach().float().cpu().numpy())
+            return chunk
+
+        setattr(self.policy, self.method, monitored_chunk)
+        self.policy._pfd_tap = self
+        self.attached = True
+
+    def detach(self) -> None:
+        if not self.attached:
+            return
+        if self._had_own:
+            setattr(self.policy, self.method, self._saved)
+        else:
+            delattr(self.policy, self.method)
+        if getattr(self.policy, "_pfd_tap", None) is self:
+            del self.policy._pfd_tap
+        self.attached = False
+        self.pending.clear()
+
+    def take(self) -> list[np.ndarray]:
+        """Raw scores of the inferences since the last call, oldest first."""
+        out, self.pending = self.pending, []
+        return out
+
+
+def build_monitor(policy: nn.Module, monitor: Monitor | None) -> Monitor:
+    if monitor is None:
+        return PFD(policy)
+    if not isinstance(monitor, Monitor):
+        raise TypeError(f"monitor must be a pfd_gym monitor (PFD, Sampling, ...), got {type(monitor).__name__}")
+    if monitor.policy is not policy:
+        raise ValueError("the monitor was built for another policy than the one given to the wrapper")
+    return monitor
+
+
+def resolve_threshold(threshold, monitor: Monitor, window: int) -> float:
+    """A float, a CalibrationRecord or a path to one -> the threshold (inf when None, with a warning)."""
+    if threshold is None:
+        warnings.warn(
+            f"no threshold given: {monitor.name} scores are reported but the alarm never fires; pass "
+            f"threshold=<float | CalibrationRecord | path to a calibration JSON>",
+            UserWarning,
+            stacklevel=3,
+        )
+        return math.inf
+    if isinstance(threshold, str | Path):
+        threshold = CalibrationRecord.load(threshold)
+    if isinstance(threshold, CalibrationRecord):
+        threshold.check(settings_for(monitor, window))
+        return float(threshold.threshold)
+    value = float(threshold)
+    if math.isnan(value):
+        raise ValueError("threshold is NaN")
+    return value

@@ -1,0 +1,203 @@
+"""PFDMonitorVectorWrapper: one score stream per sub-env of a Gymnasium vector env."""
+
+from __future__ import annotations
+
+import math
+import weakref
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium.vector import AutoresetMode
+from torch import nn
+
+from ..metrics import first_alarm
+from ..monitors import Monitor
+from ..scoring import RunningWindow
+from .tap import PolicyTap, build_monitor, resolve_threshold
+
+
+class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
+    """The vector form of :class:`PFDMonitorWrapper`.
+
+    Each sub-env has its own window, its own episode (its own perturbation
+    factors) and its own inference counter; the policy runs on the whole batch
+    at once.  ``info`` holds the same keys as the single-env wrapper, each an
+    array over sub-envs with Gymnasium's ``_key`` mask beside it;
+    ``pfd_episode`` is an object array filled (and masked) only for the
+    sub-envs whose episode ended on this step.
+
+    Autoreset modes: with ``NEXT_STEP`` (Gymnasium's default) the step after an
+    episode's end resets that sub-env and the inference made on its final
+    observation is discarded; with ``SAME_STEP`` the sub-env's new episode
+    starts right after the step that ended the old one; with ``DISABLED`` the
+    user resets sub-envs with ``reset(options={"reset_mask": mask})``.
+    ``terminate_on_alarm`` needs ``SAME_STEP`` or ``DISABLED``: under
+    ``NEXT_STEP`` the vector env itself decides which sub-env to reset, so an
+    episode ended by the wrapper would not be reset.
+
+    Example:
+        >>> envs = gym.make_vec("pfd_gym/MetaWorld-v0", num_envs=2)  # doctest: +SKIP
+        >>> envs = PFDMonitorVectorWrapper(envs, policy, threshold=0.02)  # doctest: +SKIP
+        >>> obs, info = envs.reset(seed=0)  # doctest: +SKIP
+        >>> obs, reward, terminated, truncated, info = envs.step(policy.select_action(to_batch(obs)))  # doctest: +SKIP
+        >>> info["pfd_score"]  # doctest: +SKIP
+        array([0.0012, 0.0031])
+    """
+
+    def __init__(
+        self,
+        env: gym.vector.VectorEnv,
+        policy: nn.Module,
+        monitor: Monitor | None = None,
+        threshold=None,
+        terminate_on_alarm: bool = False,
+        window: int = 5,
+    ):
+        super().__init__(env)
+        self.policy = policy
+        self.monitor = build_monitor(policy, monitor)
+        self.prefix = f"{self.monitor.name}_"
+        self.window_length = window
+        self.threshold = resolve_threshold(threshold, self.monitor, window)
+        self.autoreset_mode = self.env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+        if isinstance(self.autoreset_mode, str):
+            self.autoreset_mode = AutoresetMode(self.autoreset_mode)
+        self.terminate_on_alarm = bool(terminate_on_alarm)
+        if self.terminate_on_alarm and self.autoreset_mode == AutoresetMode.NEXT_STEP:
+            raise ValueError(
+                "terminate_on_alarm on a vector env needs autoreset_mode SAME_STEP or DISABLED "
+                "(e.g. gym.make_vec(..., vector_kwargs={'autoreset_mode': gym.vector.AutoresetMode.SAME_STEP}))"
+            )
+        n = self.num_envs
+        self.windows = [RunningWindow(window) for _ in range(n)]
+        self._first_alarm: list[int | None] = [None] * n
+        self._prev_done = np.zeros(n, dtype=bool)
+        self._tap = PolicyTap(policy, self.monitor)
+        self._tap.attach()
+        self._finalizer = weakref.finalize(self, self._tap.detach)
+
+    # ---- per-sub-env episode bookkeeping
+    def _start(self, indices) -> None:
+        for i in indices:
+            self.windows[i].reset()
+            self._first_alarm[i] = None
+            self._prev_done[i] = False
+
+    def _summary(self, i: int) -> dict[str, Any]:
+        trace = list(self.windows[i].trace)
+        return {
+            "score_trace": trace,
+            "raw_score_trace": list(self.windows[i].raw),
+            "max_score": max(trace) if trace else math.nan,
+            "first_alarm": first_alarm(trace, self.threshold),
+        }
+
+    def _keys(self) -> dict[str, np.ndarray]:
+        p, n = self.prefix, self.num_envs
+        score = np.array([w.trace[-1] if w.trace else 0.0 for w in self.windows])
+        values = {
+            f"{p}score": score,
+            f"{p}raw_score": np.array([w.raw[-1] if w.raw else 0.0 for w in self.windows]),
+            f"{p}alarm": score > self.threshold,
+            f"{p}threshold": np.full(n, self.threshold),
+            f"{p}inference": np.array([len(w.trace) for w in self.windows]),
+            f"{p}terminated": np.zeros(n, dtype=bool),
+        }
+        return values
+
+    @staticmethod
+    def _with_masks(info: dict, values: dict[str, np.ndarray], mask: np.ndarray | None = None) -> dict:
+        out = dict(info)
+        for key, value in values.items():
+            out[key] = value
+            out[f"_{key}"] = np.ones(len(value), dtype=bool) if mask is None else mask.copy()
+        return out
+
+    # ---- Gymnasium API
+    def reset(self, *, seed=None, options: dict[str, Any] | None = None):
+        mask = None if options is None else options.get("reset_mask")
+        obs, info = self.env.reset(seed=seed, options=options)
+        indices = range(self.num_envs) if mask is None else np.flatnonzero(mask)
+        if mask is None:
+            self.monitor.reset(seed=seed, num_entries=self.num_envs)
+        else:
+            seeds = seed if seed is None or isinstance(seed, int) else [seed[i] for i in indices]
+            self.monitor.reset(seed=seeds, entries=list(indices))
+        self._tap.take()
+        self._start(indices)
+        return obs, self._with_masks(info, self._keys())
+
+    def step(self, actions):
+        obs, rewards, terminations, truncations, info = self.env.step(actions)
+        terminations = np.array(terminations, dtype=bool)
+        n, p = self.num_envs, self.prefix
+        resetting = self._prev_done.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros(n, bool)
+        for u in self._tap.take():
+            if u.shape != (n,):
+                raise ValueError(f"the policy ran on a batch of {u.shape[0]} observations for {n} sub-envs")
+            for i in np.flatnonzero(~resetting):
+                self.windows[i].push(float(u[i]))
+        if resetting.any():  # this step reset those sub-envs: their new episode starts now
+            self.monitor.reset(entries=list(np.flatnonzero(resetting)))
+            self._start(np.flatnonzero(resetting))
+        values = self._keys()
+        for i in np.flatnonzero(values[f"{p}alarm"] & ~resetting):
+            if self._first_alarm[i] is None:
+                self._first_alarm[i] = int(values[f"{p}inference"][i])
+                if self.terminate_on_alarm and not (terminations[i] or truncations[i]):
+                    terminations[i] = True
+                    values[f"{p}terminated"][i] = True
+        done = terminations | np.asarray(truncations, dtype=bool)
+        info = self._with_masks(info, values)
+        if done.any():
+            episodes = np.full(n, None, dtype=object)
+            for i in np.flatnonzero(done):
+                episodes[i] = self._summary(i)
+            info[f"{p}episode"] = episodes
+            info[f"_{p}episode"] = done.copy()
+        alarm_stops = values[f"{p}terminated"]
+        if alarm_stops.any() and self.autoreset_mode == AutoresetMode.SAME_STEP:
+            obs, info = self._reset_after_alarm(obs, info, alarm_stops)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP:
+            ended = np.flatnonzero(done)
+            if len(ended):
+                self.monitor.reset(entries=list(ended))
+                self._start(ended)
+        else:
+            self._prev_done = done
+        return obs, rewards, terminations, truncations, info
+
+    def _reset_after_alarm(self, obs, info, mask: np.ndarray):
+        """SAME_STEP: reset the sub-envs the alarm ended, as the vector env does for its own ends."""
+        final_obs = info.get("final_obs", np.full(self.num_envs, None, dtype=object))
+        final_info = info.get("final_info", {})
+        final_mask = info.get("_final_obs", np.zeros(self.num_envs, dtype=bool)).copy()
+        for i in np.flatnonzero(mask):
+            final_obs[i] = self._index(obs, i)
+            final_mask[i] = True
+        new_obs, reset_info = self.env.reset(options={"reset_mask": mask})
+        obs = self._merge(obs, new_obs, mask)
+        info = dict(info)
+        info["final_obs"], info["_final_obs"] = final_obs, final_mask
+        info["final_info"], info["_final_info"] = final_info, final_mask.copy()
+        return obs, info
+
+    @staticmethod
+    def _index(obs, i):
+        if isinstance(obs, dict):
+            return {k: PFDMonitorVectorWrapper._index(v, i) for k, v in obs.items()}
+        return obs[i]
+
+    @staticmethod
+    def _merge(old, new, mask):
+        if isinstance(old, dict):
+            return {k: PFDMonitorVectorWrapper._merge(old[k], new[k], mask) for k in old}
+        out = np.array(old, copy=True)
+        out[mask] = np.asarray(new)[mask]
+        return out
+
+    def close(self, **kwargs):
+        """Give the policy back as it was, then close the env."""
+        self._finalizer()
+        return super().close(**kwargs)
