@@ -74,3 +74,33 @@ class RunningWindow:
     def max(self) -> float:
         """U_max of the stream so far (NaN before the first push)."""
         return max(self.trace) if self.trace else float("nan")
+
+
+def action_conditional_entropy(points: ArrayLike, cell_size) -> np.ndarray:
+    """ACE (FIPER): mean over horizon steps of the base-2 entropy of K points on a grid.
+
+    ``points`` is (K, B, H, 3): the K sampled chunks as end-effector
+    positions.  For each entry and horizon step the grid starts at that step's
+    minimum (and reaches past its maximum), with cells of ``cell_size`` per
+    axis; the K points are binned and the Shannon entropy of the counts is
+    taken.  Returns (B,) in bits: 0 when all points share a cell, log2(m) when
+    they fall evenly into m cells.
+    """
+    pts = points.detach().cpu().double().numpy() if isinstance(points, torch.Tensor) else np.asarray(points, float)
+    if pts.ndim != 4:
+        raise ValueError(f"points must have shape (K, B, H, axes), got {pts.shape}")
+    cell = np.asarray(cell_size, dtype=float)
+    if cell.shape != (pts.shape[-1],) or not (cell > 0).all():
+        raise ValueError(f"cell_size must be {pts.shape[-1]} positive numbers, got {cell_size}")
+    K, B, H, _ = pts.shape
+    out = np.zeros(B)
+    for b in range(B):
+        total = 0.0
+        for h in range(H):
+            p = pts[:, b, h]
+            cells = np.floor((p - p.min(axis=0)) / cell).astype(np.int64)
+            _, counts = np.unique(cells, axis=0, return_counts=True)
+            prob = counts / K
+            total += float(-(prob * np.log2(prob)).sum())
+        out[b] = total / H
+    return out

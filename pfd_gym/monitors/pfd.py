@@ -2,16 +2,15 @@
 
 from __future__ import annotations
 
-from contextlib import nullcontext
-
 import torch
 from torch import nn
 
-from ..perturb.adapters import batch_size, repeat_batch
+from ..perturb.adapters import batch_size
 from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed, sample_factors
 from ..perturb.targets import PRESETS, policy_type, resolve_targets
 from ..scoring import chunk_variance
 from .base import Monitor
+from .passes import Pass, repeat_noise, run_passes
 
 MODES = ("batched", "sequential")
 
@@ -90,10 +89,8 @@ class PFD(Monitor):
         if batch_dim is None:
             batch_dim = preset.batch_dim if (preset is not None and targets == "auto") else 0
         self.batch_dim = int(batch_dim)
-        self.episodes_: list[int] | None = None
         self._entry_factors: list[dict] = []
         self._stacked: dict[str, LowRankFactors] | None = None
-        self._next_episode = 0
 
     def _params(self):
         return {
@@ -106,51 +103,22 @@ class PFD(Monitor):
             "exact_base": self.exact_base,
         }
 
-    def reset(self, seed=None, *, entries=None, num_entries: int | None = None) -> None:
-        """Start new episodes: draw new factors, fixed until the next reset.
-
-        ``seed`` (int) names the episode, so ``reset(seed=s)`` always draws
-        the same factors; without it the next episode number is used.  For a
-        batch of independent episodes (a vector env), ``num_entries`` sets
-        how many entries hold their own factors and ``entries`` resets only
-        those indices; entry j of a reset gets episode ``seed + j`` (or
-        ``seed[j]`` for a list), as Gymnasium seeds sub-envs.
-        """
-        if num_entries is not None:
-            if num_entries < 1:
-                raise ValueError(f"num_entries must be >= 1, got {num_entries}")
-            if entries is not None and num_entries != len(self._entry_factors):
-                raise ValueError("pass num_entries without entries to resize the set of entries")
-            self._entry_factors = [{} for _ in range(num_entries)]
-            self.episodes_ = [-1] * num_entries
-        elif not self._entry_factors:
-            self._entry_factors = [{}]
-            self.episodes_ = [-1]
-        indices = list(range(len(self._entry_factors))) if entries is None else [int(i) for i in entries]
-        if isinstance(seed, int) or seed is None:
-            seeds = [None if seed is None else seed + j for j in range(len(indices))]
-        else:
-            seeds = list(seed)
-            if len(seeds) != len(indices):
-                raise ValueError(f"{len(seeds)} seeds for {len(indices)} entries")
+    def _start_entry(self, index: int, episode: int) -> None:
+        generator = episode_generator(self.seed, episode)
         modules = dict(self.policy.named_modules())
-        for i, s in zip(indices, seeds):
-            if not 0 <= i < len(self._entry_factors):
-                raise IndexError(f"entry {i} out of range for {len(self._entry_factors)} entries")
-            episode = self._next_episode if s is None else int(s)
-            self._next_episode = max(self._next_episode, episode) + 1
-            generator = episode_generator(self.seed, episode)
-            self._entry_factors[i] = {
-                name: sample_factors(modules[name], self.num_variants - 1, self.rank, self.sigma, generator)
-                for name in self.targets
-            }
-            self.episodes_[i] = episode
+        factors = {
+            name: sample_factors(modules[name], self.num_variants - 1, self.rank, self.sigma, generator)
+            for name in self.targets
+        }
+        if index == len(self._entry_factors):
+            self._entry_factors.append(factors)
+        else:
+            self._entry_factors[index] = factors
         self._stacked = None
 
-    @property
-    def episode_(self) -> int | None:
-        """The episode number of entry 0 (``None`` before the first reset)."""
-        return self.episodes_[0] if self.episodes_ else None
+    def _resize_entries(self, num_entries: int) -> None:
+        self._entry_factors = []
+        self._stacked = None
 
     @property
     def factors_(self) -> dict[str, LowRankFactors] | None:
@@ -177,15 +145,7 @@ class PFD(Monitor):
     @torch.no_grad()
     def variant_chunks(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The K variants' chunks, shape (K, B, H, d), all on the same noise."""
-        if not self._entry_factors:
-            self.reset()
-        B = batch_size(batch)
-        E = len(self._entry_factors)
-        if E not in (1, B):
-            raise ValueError(
-                f"the monitor holds episodes for {E} entries but the batch has {B}; "
-                f"call reset(num_entries={B}) (one episode per batch entry) or reset(num_entries=1)"
-            )
+        B = self._check_entries(batch)
         K = self.num_variants
         if noise is None:
             device = next(self.policy.parameters()).device
@@ -193,22 +153,18 @@ class PFD(Monitor):
         elif noise.shape[0] != B:
             raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
         if self.mode == "sequential":
-            passes = [range(k, k + 1) for k in range(K)]
+            groups = [range(k, k + 1) for k in range(K)]
         elif self.exact_base:
-            passes = [range(0, 1), range(1, K)]
+            groups = [range(0, 1), range(1, K)]
         else:
-            passes = [range(0, K)]
-        share = self.adapter.can_share_prefix(self.targets)
-        cache: dict = {}
-        chunks = []
-        for variants in passes:
-            V = len(variants)
-            inputs = batch if (share or V == 1) else repeat_batch(batch, V)
-            noise_v = noise if noise is None or V == 1 else noise.repeat(V, *([1] * (noise.ndim - 1)))
-            prefix = self.adapter.shared_prefix(V, cache) if share else nullcontext()
-            with prefix, perturbed(self.policy, self.factors_, variants, batch_dim=self.batch_dim):
-                chunk = self.adapter.chunk(dict(inputs), noise_v)
-            if chunk.shape[0] != V * B:
-                raise RuntimeError(f"policy returned {chunk.shape[0]} chunks for {V} variants x {B} entries")
-            chunks.append(chunk.reshape(V, B, *chunk.shape[1:]))
-        return torch.cat(chunks)
+            groups = [range(0, K)]
+        factors = self.factors_
+        passes = [
+            Pass(
+                copies=len(v),
+                noise=repeat_noise(noise, len(v)),
+                context=lambda v=v: perturbed(self.policy, factors, v, batch_dim=self.batch_dim),
+            )
+            for v in groups
+        ]
+        return run_passes(self.adapter, batch, passes, self.adapter.can_share_prefix(self.targets))

@@ -1,0 +1,182 @@
+"""Embedding-based baselines: PCA-KMeans (Sirius-Fleet / SAFE) and RND (FIPER's RND-OE).
+
+Both read e_t, the final-layer action-token embedding averaged over the
+chunk, taken by a forward pre-hook: the input of the action output
+projection (SmolVLA, pi0, pi0.5: the action expert's last hidden states at
+the final denoising step; ACT: the decoder output before ``action_head``).
+Both are fitted on successful reference rollouts only.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from sklearn.cluster import KMeans
+from sklearn.decomposition import PCA
+from torch import nn
+
+from ..perturb.targets import policy_type
+from .base import Monitor
+from .passes import capture_input
+
+EMBEDDING_MODULES = {
+    "smolvla": "model.action_out_proj",
+    "pi0": "model.action_out_proj",
+    "pi05": "model.action_out_proj",
+    "act": "model.action_head",
+}
+
+
+class EmbeddingMonitor(Monitor):
+    """A monitor whose score is a function of e_t; subclasses fit and score embeddings."""
+
+    requires_reference = True
+
+    def __init__(self, policy: nn.Module, embedding_module: str | None = None):
+        super().__init__(policy)
+        name = embedding_module or EMBEDDING_MODULES.get(policy_type(policy))
+        if name is None:
+            raise ValueError(
+                f"no embedding preset for policy type {policy_type(policy)!r}; pass embedding_module=<name of the "
+                f"module whose input is the action-token embedding (B, H, D)>"
+            )
+        modules = dict(policy.named_modules())
+        if name not in modules:
+            raise ValueError(f"embedding_module {name!r} is not a module of the policy")
+        self.embedding_module = name
+        self._module = modules[name]
+
+    @torch.no_grad()
+    def embed(self, batch: dict, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """(the policy's chunk, e_t (B, D)) from one unmonitored pass."""
+        B = self._check_entries(batch)
+        if noise is None:
+            noise = self.adapter.sample_noise(B, next(self.policy.parameters()).device)
+        store: dict = {}
+        with capture_input(self._module, store):
+            chunk = self.adapter.chunk(dict(batch), noise)
+        tokens = store["input"].float()
+        if tokens.ndim != 3 or tokens.shape[0] != B:
+            raise RuntimeError(
+                f"{self.embedding_module} got an input of shape {tuple(tokens.shape)}; expected (B={B}, H, D)"
+            )
+        return chunk, tokens.mean(dim=1)
+
+    def reference_embeddings(self, reference) -> np.ndarray:
+        rows = [self.embed(batch, noise)[1].cpu().numpy() for batch, noise in reference.batches()]
+        if not rows:
+            raise ValueError("the reference set holds no inference")
+        return np.concatenate(rows)
+
+    @torch.no_grad()
+    def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
+        chunk, e = self.embed(batch, noise)
+        return chunk, torch.as_tensor(self.score_embeddings(e.cpu().numpy()), dtype=torch.float32)
+
+    def score_embeddings(self, e: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+
+class PCAKMeans(EmbeddingMonitor):
+    """Distance of e_t to the nearest KMeans centroid in a PCA space of the reference embeddings."""
+
+    name = "pca_kmeans"
+
+    def __init__(self, policy: nn.Module, n_components: int = 8, n_clusters: int = 8, seed: int = 0,
+                 embedding_module: str | None = None):
+        super().__init__(policy, embedding_module)
+        self.n_components = int(n_components)
+        self.n_clusters = int(n_clusters)
+        self.seed = int(seed)
+        self.pca_: PCA | None = None
+        self.kmeans_: KMeans | None = None
+
+    def _params(self):
+        return {"n_components": self.n_components, "n_clusters": self.n_clusters, "seed": self.seed,
+                "embedding_module": self.embedding_module}
+
+    def fit(self, reference) -> "PCAKMeans":
+        return self.fit_embeddings(self.reference_embeddings(reference))
+
+    def fit_embeddings(self, e: np.ndarray) -> "PCAKMeans":
+        if len(e) < self.n_clusters:
+            raise ValueError(f"{len(e)} reference embeddings are fewer than n_clusters={self.n_clusters}")
+        self.pca_ = PCA(n_components=min(self.n_components, *e.shape), random_state=self.seed).fit(e)
+        self.kmeans_ = KMeans(n_clusters=self.n_clusters, n_init=10, random_state=self.seed).fit(self.pca_.transform(e))
+        return self
+
+    def score_embeddings(self, e: np.ndarray) -> np.ndarray:
+        if self.kmeans_ is None:
+            raise RuntimeError("PCAKMeans is not fitted: call fit(reference) first")
+        return self.kmeans_.transform(self.pca_.transform(e)).min(axis=1)
+
+
+def _mlp(sizes: Sequence[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class RND(EmbeddingMonitor):
+    """Random network distillation: error of a trained predictor against a frozen random target.
+
+    Sizes are configurable; FIPER's target is d-1024-2048-4096-512, the
+    defaults here are smaller for CPU use.  Embeddings are standardised with
+    the reference mean and std; training is seeded.
+    """
+
+    name = "rnd"
+
+    def __init__(self, policy: nn.Module, target_sizes: Sequence[int] = (256, 256, 64),
+                 predictor_sizes: Sequence[int] = (256, 256, 64), epochs: int = 300, lr: float = 1e-3,
+                 batch_size: int = 256, seed: int = 0, embedding_module: str | None = None):
+        super().__init__(policy, embedding_module)
+        if target_sizes[-1] != predictor_sizes[-1]:
+            raise ValueError("target and predictor must end in the same output size")
+        self.target_sizes = tuple(int(s) for s in target_sizes)
+        self.predictor_sizes = tuple(int(s) for s in predictor_sizes)
+        self.epochs, self.lr, self.batch_size, self.seed = int(epochs), float(lr), int(batch_size), int(seed)
+        self.target_: nn.Module | None = None
+        self.predictor_: nn.Module | None = None
+
+    def _params(self):
+        return {"target_sizes": list(self.target_sizes), "predictor_sizes": list(self.predictor_sizes),
+                "epochs": self.epochs, "lr": self.lr, "batch_size": self.batch_size, "seed": self.seed,
+                "embedding_module": self.embedding_module}
+
+    def fit(self, reference) -> "RND":
+        return self.fit_embeddings(self.reference_embeddings(reference))
+
+    def fit_embeddings(self, e: np.ndarray) -> "RND":
+        g = torch.Generator().manual_seed(self.seed)
+        x = torch.as_tensor(e, dtype=torch.float32)
+        self.mean_, self.std_ = x.mean(0), x.std(0, correction=0).clamp_min(1e-6)
+        x = (x - self.mean_) / self.std_
+        with torch.random.fork_rng(devices=[]):  # leaves the caller's random stream alone
+            torch.manual_seed(self.seed)
+            self.target_ = _mlp([x.shape[1], *self.target_sizes]).requires_grad_(False)
+            self.predictor_ = _mlp([x.shape[1], *self.predictor_sizes])
+        optimiser = torch.optim.Adam(self.predictor_.parameters(), lr=self.lr)
+        with torch.enable_grad():
+            for _ in range(self.epochs):
+                order = torch.randperm(len(x), generator=g)
+                for start in range(0, len(x), self.batch_size):
+                    rows = x[order[start : start + self.batch_size]]
+                    loss = (self.predictor_(rows) - self.target_(rows)).pow(2).sum(1).mean()
+                    optimiser.zero_grad()
+                    loss.backward()
+                    optimiser.step()
+        self.predictor_.requires_grad_(False)
+        return self
+
+    @torch.no_grad()
+    def score_embeddings(self, e: np.ndarray) -> np.ndarray:
+        if self.predictor_ is None:
+            raise RuntimeError("RND is not fitted: call fit(reference) first")
+        x = (torch.as_tensor(e, dtype=torch.float32) - self.mean_) / self.std_
+        return (self.predictor_(x) - self.target_(x)).norm(dim=1).numpy()

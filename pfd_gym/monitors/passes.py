@@ -1,0 +1,69 @@
+"""Forward passes that carry several variants (or samples) of one batch at once."""
+
+from __future__ import annotations
+
+from contextlib import contextmanager, nullcontext
+from dataclasses import dataclass
+from typing import Callable, ContextManager
+
+import torch
+from torch import nn
+
+from ..perturb.adapters import PolicyAdapter, batch_size, repeat_batch
+
+
+@dataclass
+class Pass:
+    """``copies`` copies of the batch in one forward pass, variant-major.
+
+    ``noise`` is the pass's generation noise, (copies * B, H, D), or None for a
+    deterministic policy; ``context`` (e.g. perturbation hooks) is entered
+    around the call.
+    """
+
+    copies: int
+    noise: torch.Tensor | None = None
+    context: Callable[[], ContextManager] | None = None
+
+
+def repeat_noise(noise: torch.Tensor | None, copies: int) -> torch.Tensor | None:
+    if noise is None or copies == 1:
+        return noise
+    return noise.repeat(copies, *([1] * (noise.ndim - 1)))
+
+
+@torch.no_grad()
+def run_passes(adapter: PolicyAdapter, batch: dict, passes: list[Pass], share_prefix: bool) -> torch.Tensor:
+    """The chunks of every pass, stacked: (sum of copies, B, H, d).
+
+    With ``share_prefix`` the work before the first perturbed layer (SmolVLA's
+    prefix embedding) runs once for all passes.  The first pass with one copy
+    and no context is exactly the unmonitored computation.
+    """
+    B = batch_size(batch)
+    cache: dict = {}
+    chunks = []
+    for p in passes:
+        inputs = batch if (share_prefix or p.copies == 1) else repeat_batch(batch, p.copies)
+        prefix = adapter.shared_prefix(p.copies, cache) if share_prefix else nullcontext()
+        extra = p.context() if p.context is not None else nullcontext()
+        with prefix, extra:
+            chunk = adapter.chunk(dict(inputs), p.noise)
+        if chunk.shape[0] != p.copies * B:
+            raise RuntimeError(f"policy returned {chunk.shape[0]} chunks for {p.copies} copies x {B} entries")
+        chunks.append(chunk.reshape(p.copies, B, *chunk.shape[1:]))
+    return torch.cat(chunks)
+
+
+@contextmanager
+def capture_input(module: nn.Module, store: dict, key: str = "input"):
+    """Keep the input of the module's last call in ``store[key]`` while the block runs."""
+
+    def hook(mod, args):
+        store[key] = args[0].detach()
+
+    handle = module.register_forward_pre_hook(hook)
+    try:
+        yield store
+    finally:
+        handle.remove()
