@@ -1,7 +1,10 @@
 """Latency and memory of one monitored inference against an unmonitored one.
 
-For K = 2..5 it times ``PFD.predict`` (batched and sequential) against the
-policy's own ``predict_action_chunk`` on the same batch and noise, and reports
+For K = 2..5 it times ``PFD.predict`` in its three modes -- batched (the
+default: variant 0 as its own exact pass, the K-1 perturbed variants in one
+pass), one-pass (all K variants in one pass, ``exact_base=False``) and
+sequential (K passes) -- against the policy's own ``predict_action_chunk`` on
+the same batch and noise, and reports
 the extra memory PFD holds (the low-rank factors) against the model's
 parameter bytes.  Two models: the tiny SmolVLA pfd-gym trains, and SmolVLA on
 the full-size architecture of its default VLM (SmolVLM2-500M; random weights
@@ -82,23 +85,27 @@ def bench(kind: str, repeats: int, tmp: str) -> list[str]:
     param_bytes = sum(p.numel() * p.element_size() for p in policy.parameters())
     rows = []
     for k in range(2, 6):
-        monitors = {m: PFD(policy, sigma=0.1, num_variants=k, mode=m) for m in ("batched", "sequential")}
+        monitors = {
+            "batched": PFD(policy, sigma=0.1, num_variants=k),
+            "one-pass": PFD(policy, sigma=0.1, num_variants=k, exact_base=False),
+            "sequential": PFD(policy, sigma=0.1, num_variants=k, mode="sequential"),
+        }
         for m in monitors.values():
             m.reset()
             m.predict(dict(batch), noise=noise)  # warm-up
         policy.predict_action_chunk(dict(batch), noise=noise)
-        times = {"base": [], "batched": [], "sequential": []}
+        times = {"base": [], **{name: [] for name in monitors}}
         for _ in range(repeats):  # interleaved so that machine noise hits all three alike
             times["base"] += timed(lambda: policy.predict_action_chunk(dict(batch), noise=noise), 1)
             for name, m in monitors.items():
                 times[name] += timed(lambda: m.predict(dict(batch), noise=noise), 1)
         med = {name: statistics.median(v) for name, v in times.items()}
         extra = monitors["batched"].extra_bytes
+        base = med["base"]
         rows.append(
-            f"| {kind} | {k} | {med['base'] * 1e3:.1f} | {med['batched'] * 1e3:.1f} | {med['sequential'] * 1e3:.1f} "
-            f"| {med['batched'] / med['base']:.2f}x | {med['sequential'] / med['base']:.2f}x "
-            f"| {med['batched'] / med['sequential']:.2f} | {param_bytes / 2**20:.1f} | {extra / 2**20:.2f} "
-            f"| {100 * extra / param_bytes:.1f}% |"
+            f"| {kind} | {k} | {base * 1e3:.1f} | {med['batched'] / base:.2f}x | {med['one-pass'] / base:.2f}x "
+            f"| {med['sequential'] / base:.2f}x | {med['batched'] / med['sequential']:.2f} "
+            f"| {param_bytes / 2**20:.1f} | {extra / 2**20:.2f} | {100 * extra / param_bytes:.1f}% |"
         )
         print(rows[-1], flush=True)
     return rows
@@ -113,9 +120,9 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     header = (
-        "| model | K | unmonitored ms | batched ms | sequential ms | batched / unmonitored "
-        "| sequential / unmonitored | batched / sequential | params MiB | factors MiB | factors / params |\n"
-        "|---|---|---|---|---|---|---|---|---|---|---|"
+        "| model | K | unmonitored ms | batched (default) | one-pass | sequential "
+        "| batched / sequential | params MiB | factors MiB | factors / params |\n"
+        "|---|---|---|---|---|---|---|---|---|---|"
     )
     print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
     print(header, flush=True)

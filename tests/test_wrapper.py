@@ -234,3 +234,34 @@ def test_vector_terminate_on_alarm(tiny):
     # policy's action queue still holds the chunk of step 1)
     assert records[2]["pfd_inference"].tolist() == [0, 0] and not records[2]["pfd_alarm"].any()
     envs.close()
+
+
+class ActionLog(gym.Wrapper):
+    """Keeps every action the inner env receives."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.received = []
+
+    def step(self, action):
+        self.received.append(np.array(action, copy=True))
+        return self.env.step(action)
+
+
+def test_metaworld_actions_identical_with_and_without_the_wrapper(tiny):
+    import pfd_gym.envs  # noqa: F401  (registers the env)
+
+    policy, pre = tiny
+    runs = []
+    for monitored in (False, True):
+        log = ActionLog(gym.make("pfd_gym/MetaWorld-v0", task="drawer-open-v3", max_episode_steps=15))
+        env = PFDMonitorWrapper(log, policy, PFD(policy, sigma=0.5), threshold=1.0) if monitored else log
+        infos, _, truncated = run_episode(env, policy, pre, task="open the drawer")
+        assert truncated
+        if monitored:
+            assert all(math.isfinite(i["pfd_score"]) for i in infos) and infos[-1]["pfd_inference"] == 2
+        runs.append(log.received)
+        env.close()
+    assert len(runs[0]) == len(runs[1]) == 15
+    for a, b in zip(*runs):
+        np.testing.assert_array_equal(a, b)
