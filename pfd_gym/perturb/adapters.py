@@ -86,6 +86,7 @@ class PolicyAdapter:
         return fn(self.policy, batch, noise=noise) if noise is not None else fn(self.policy, batch)
 
     def can_share_prefix(self, targets: list[str]) -> bool:
+        """Whether every target runs after the fan-out point (no targets: always, where there is one)."""
         return bool(self.fanout_prefixes) and all(t.startswith(self.fanout_prefixes) for t in targets)
 
     def shared_prefix(self, copies: int, cache: dict):

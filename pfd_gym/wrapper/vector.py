@@ -54,7 +54,16 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         terminate_on_alarm: bool = False,
         window: int = 5,
     ):
-        super().__init__(env)
+        if isinstance(env, gym.vector.VectorEnv):
+            super().__init__(env)
+        elif all(hasattr(env, a) for a in ("num_envs", "reset", "step")):
+            # Vector envs that only quack like one (lerobot's lazy AsyncVectorEnv).
+            self.env = env
+            self._observation_space = self._action_space = None
+            self._single_observation_space = self._single_action_space = None
+            self._metadata = None
+        else:
+            raise TypeError(f"expected a Gymnasium vector env, got {type(env).__name__}")
         self.policy = policy
         self.monitor = build_monitor(policy, monitor)
         self.prefix = f"{self.monitor.name}_"
@@ -92,6 +101,9 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
             "max_score": max(trace) if trace else math.nan,
             "first_alarm": first_alarm(trace, self.threshold),
         }
+
+    def _episode_ended(self, index: int, summary: dict[str, Any]) -> None:
+        """Called for each sub-env whose episode ended on this step, before its new episode starts."""
 
     def _keys(self) -> dict[str, np.ndarray]:
         p, n = self.prefix, self.num_envs
@@ -154,6 +166,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
             episodes = np.full(n, None, dtype=object)
             for i in np.flatnonzero(done):
                 episodes[i] = self._summary(i)
+                self._episode_ended(i, episodes[i])
             info[f"{p}episode"] = episodes
             info[f"_{p}episode"] = done.copy()
         alarm_stops = values[f"{p}terminated"]
@@ -197,7 +210,17 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         out[mask] = np.asarray(new)[mask]
         return out
 
+    # Sub-env attribute access goes to the wrapped vector env (lerobot's rollout uses it).
+    def call(self, name: str, *args, **kwargs):
+        return self.env.call(name, *args, **kwargs)
+
+    def get_attr(self, name: str):
+        return self.env.get_attr(name)
+
+    def set_attr(self, name: str, values):
+        return self.env.set_attr(name, values)
+
     def close(self, **kwargs):
         """Give the policy back as it was, then close the env."""
         self._finalizer()
-        return super().close(**kwargs)
+        return self.env.close(**kwargs)
