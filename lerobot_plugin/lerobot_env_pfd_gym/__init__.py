@@ -1,0 +1,44 @@
+"""pfd-gym's lerobot plugin, imported by lerobot's ``register_third_party_plugins()``.
+
+It registers the Meta-World shift suites as ``--env.type=metaworld_shift`` and,
+only when ``lerobot-eval`` is given a ``--monitor`` option, runs the requested
+failure monitors on the evaluation episodes: ``--monitor pfd`` (also
+``--monitor=pfd``, ``--monitor.type=pfd``, ``--monitor pfd,sampling,ace``) with
+settings ``--monitor.<name>=<value>`` (see :class:`options.MonitorConfig`).
+Without ``--monitor`` nothing but the env type is registered and
+``lerobot-eval`` behaves and writes exactly as without the plugin.
+"""
+
+from __future__ import annotations
+
+import sys
+
+from . import env_config  # noqa: F401  (registers --env.type=metaworld_shift)
+from .options import MonitorConfig, parse_monitor_args, split_monitor_args
+
+__all__ = ["MonitorConfig", "install"]
+
+
+def _running_lerobot_eval() -> bool:
+    main = sys.modules.get("__main__")
+    spec = getattr(main, "__spec__", None)
+    script = sys.argv[0].rsplit("/", 1)[-1] if sys.argv else ""
+    return script in ("lerobot-eval", "lerobot_eval.py") or getattr(spec, "name", "") == "lerobot.scripts.lerobot_eval"
+
+
+def install(argv: list[str] | None = None) -> MonitorConfig | None:
+    """Take the --monitor options out of ``argv`` (default sys.argv) and hook them into lerobot-eval."""
+    args = sys.argv if argv is None else argv
+    monitor_args, rest = split_monitor_args(args[1:])
+    if monitor_args is None:
+        return None
+    cfg = parse_monitor_args(monitor_args)
+    args[1:] = rest
+    from .hooks import install_hooks
+
+    install_hooks(cfg)
+    return cfg
+
+
+if _running_lerobot_eval():
+    install()

@@ -1,0 +1,98 @@
+"""``--monitor ...`` options of lerobot-eval, parsed with draccus like lerobot's own."""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass
+
+import draccus
+
+
+@dataclass
+class MonitorConfig:
+    """Settings of ``--monitor``; each is given as ``--monitor.<name>=<value>``."""
+
+    # Monitors to run, comma-separated: pfd, sampling, ace, pca_kmeans, rnd. Several score the same episodes.
+    type: str = "pfd"
+    # PFD's perturbation scale (default: the policy type's preset).
+    sigma: float | None = None
+    # K: PFD variants, or Sampling / ACE samples.
+    num_variants: int = 5
+    # PFD's rank r.
+    rank: int = 64
+    # Seed of PFD's factors and of Sampling's extra noise.
+    seed: int = 0
+    # T_w, inferences in the window.
+    window: int = 5
+    # Conformal level for --monitor.calibrate.
+    alpha: float = 0.05
+    # A calibration record (JSON) whose threshold this run uses (one monitor).
+    calibration: str | None = None
+    # Write a calibration record from this run's successful episodes to this file (one monitor).
+    calibrate: str | None = None
+    # Directory of a reference set (reference.pt) for ace, pca_kmeans, rnd.
+    reference: str | None = None
+    # Write this run's successful episodes as a reference set (reference.pt) into this directory.
+    record_reference: str | None = None
+    # End an episode at its first alarm (one monitor and a threshold).
+    terminate_on_alarm: bool = False
+    # ACE: the env's action scale for delta actions (Meta-World: 0.01); None treats actions as absolute.
+    ace_scale: float | None = 0.01
+    # PCA-KMeans sizes.
+    n_components: int = 8
+    n_clusters: int = 8
+    # RND training epochs.
+    rnd_epochs: int = 300
+
+    @property
+    def names(self) -> list[str]:
+        return [n.strip() for n in self.type.split(",") if n.strip()]
+
+
+def split_monitor_args(argv: list[str]) -> tuple[list[str] | None, list[str]]:
+    """(the --monitor arguments as draccus arguments, or None; the rest of argv)."""
+    mine: list[str] = []
+    rest: list[str] = []
+    found = False
+    i = 0
+    while i < len(argv):
+        arg = argv[i]
+        if arg == "--monitor" or arg.startswith("--monitor=") or arg.startswith("--monitor."):
+            found = True
+            key, eq, value = arg.partition("=")
+            field = key[len("--monitor") :].lstrip(".") or "type"
+            if not eq:
+                nxt = argv[i + 1] if i + 1 < len(argv) else None
+                if nxt is not None and not nxt.startswith("--"):
+                    value, i = nxt, i + 1
+                elif field == "terminate_on_alarm":
+                    value = "true"
+                else:
+                    value = ""
+            mine.append(f"--{field}={value}")
+        else:
+            rest.append(arg)
+        i += 1
+    return (mine if found else None), rest
+
+
+def parse_monitor_args(args: list[str]) -> MonitorConfig:
+    cfg = draccus.parse(config_class=MonitorConfig, args=args)
+    from pfd_gym.monitors import MONITORS
+
+    unknown = [n for n in cfg.names if n not in MONITORS]
+    if unknown or not cfg.names:
+        sys.stderr.write(
+            f"lerobot-eval: error: --monitor: unknown monitor {', '.join(unknown) or repr(cfg.type)}; "
+            f"choose from {', '.join(MONITORS)}\n"
+        )
+        sys.exit(2)
+    single_only = [o for o, v in (("calibration", cfg.calibration), ("calibrate", cfg.calibrate),
+                                  ("terminate_on_alarm", cfg.terminate_on_alarm)) if v]
+    if single_only and len(cfg.names) > 1:
+        sys.stderr.write(f"lerobot-eval: error: --monitor.{single_only[0]} works with one monitor, got {cfg.type}\n")
+        sys.exit(2)
+    if cfg.terminate_on_alarm and not cfg.calibration:
+        sys.stderr.write("lerobot-eval: error: --monitor.terminate_on_alarm needs --monitor.calibration=<file>\n")
+        sys.exit(2)
+    return cfg

@@ -1,0 +1,142 @@
+"""The ``monitor`` section of eval_info.json, the score traces file and the score-curve plot.
+
+Traces file ``monitor_traces.json``::
+
+    {"format": "pfd-gym monitor traces v1", "window": 5,
+     "thresholds": {"pfd": 0.012 | null},
+     "episodes": [{"task_group": "mw4", "task_id": 0, "episode_ix": 0, "seed": 1000, "success": true,
+                   "monitors": {"pfd": {"raw": [u_1, ...], "score": [U_1, ...], "max_score": U_max,
+                                        "first_alarm": 3 | null}}}, ...]}
+"""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from pfd_gym.calibration import CalibrationRecord
+from pfd_gym.evaluation import windowed
+from pfd_gym.metrics import first_alarm, summarize
+
+from .session import MonitorSession, to_jsonable
+
+TRACES_FILE = "monitor_traces.json"
+PLOT_FILE = "monitor_scores.png"
+
+
+def _section(name, settings, episodes, threshold, window) -> dict:
+    failed = [not e.success for e in episodes]
+    traces = windowed([e.raw[name] for e in episodes], window)
+    if threshold is None:
+        from pfd_gym.metrics import auroc
+
+        u_max = [float(np.max(t)) if len(t) else float("nan") for t in traces]
+        metrics = {"auroc": auroc(u_max, failed), "balanced_accuracy": None, "tpr": None, "tnr": None,
+                   "detection_time": None, "threshold": None,
+                   "num_failures": int(sum(failed)), "num_successes": int(len(failed) - sum(failed))}
+    else:
+        metrics = summarize(traces, failed, threshold)
+    return {"name": name, "settings": settings, **metrics}
+
+
+def write(session: MonitorSession, output_dir: str | Path) -> dict:
+    output_dir = Path(output_dir)
+    cfg = session.cfg
+    thresholds: dict[str, float | None] = {name: session.threshold for name in cfg.names}
+    if cfg.calibrate:
+        (name,) = cfg.names
+        successes = [e for e in session.episodes if e.success]
+        u_max = [float(np.max(t)) for t in windowed([e.raw[name] for e in successes], cfg.window) if len(t)]
+        record = CalibrationRecord.from_scores(u_max, cfg.alpha, session.settings()[name],
+                                               policy=_policy_description(session))
+        record.save(cfg.calibrate)
+        thresholds[name] = record.threshold
+    if cfg.record_reference:
+        session.reference_set().save(Path(cfg.record_reference) / "reference.pt")
+
+    settings = session.settings()
+    by_task, by_group = defaultdict(list), defaultdict(list)
+    for e in session.episodes:
+        by_task[(e.task_group, e.task_id)].append(e)
+        by_group[e.task_group].append(e)
+
+    def sections(episodes):
+        return {name: _section(name, settings[name], episodes, thresholds[name], cfg.window) for name in cfg.names}
+
+    monitor = {
+        "per_task": [{"task_group": g, "task_id": t, "monitors": sections(eps)} for (g, t), eps in by_task.items()],
+        "per_group": {g: sections(eps) for g, eps in by_group.items()},
+        "overall": sections(session.episodes),
+        "traces_file": TRACES_FILE,
+        "plot_file": PLOT_FILE,
+    }
+
+    traces = {
+        "format": "pfd-gym monitor traces v1",
+        "window": cfg.window,
+        "thresholds": thresholds,
+        "episodes": [
+            {
+                "task_group": e.task_group, "task_id": e.task_id, "episode_ix": e.episode_ix, "seed": e.seed,
+                "success": e.success,
+                "monitors": {
+                    name: {
+                        "raw": e.raw[name],
+                        "score": [float(x) for x in windowed([e.raw[name]], cfg.window)[0]],
+                        "max_score": float(np.max(windowed([e.raw[name]], cfg.window)[0])) if e.raw[name] else None,
+                        "first_alarm": None if thresholds[name] is None
+                        else first_alarm(windowed([e.raw[name]], cfg.window)[0], thresholds[name]),
+                    }
+                    for name in cfg.names
+                },
+            }
+            for e in session.episodes
+        ],
+    }
+    (output_dir / TRACES_FILE).write_text(json.dumps(to_jsonable(traces), indent=1) + "\n")
+    plot(traces, output_dir / PLOT_FILE)
+
+    info_path = output_dir / "eval_info.json"
+    info = json.loads(info_path.read_text())
+    info["monitor"] = to_jsonable(monitor)
+    info_path.write_text(json.dumps(info, indent=2))
+    return monitor
+
+
+def _policy_description(session: MonitorSession) -> dict:
+    from pfd_gym.monitors import describe_policy
+
+    return describe_policy(session._policy) if session._policy is not None else {}
+
+
+def plot(traces: dict, path: Path) -> None:
+    """U_t of every episode against the threshold, failures in red, the first crossing marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(traces["thresholds"])
+    fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.5), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        threshold = traces["thresholds"][name]
+        for e in traces["episodes"]:
+            m = e["monitors"][name]
+            t = np.arange(1, len(m["score"]) + 1)
+            color = "tab:green" if e["success"] else "tab:red"
+            ax.plot(t, m["score"], color=color, alpha=0.6, lw=1)
+            if m["first_alarm"] is not None:
+                k = m["first_alarm"]
+                ax.plot([k], [m["score"][k - 1]], marker="x", color="black", ms=6)
+        if threshold is not None:
+            ax.axhline(threshold, color="black", ls="--", lw=1, label=f"threshold {threshold:.3g}")
+            ax.legend(loc="upper left", fontsize=8)
+        ax.set_title(f"{name}: U_t (green success, red failure, x first alarm)", fontsize=9)
+        ax.set_xlabel("inference t")
+        ax.set_ylabel("U_t")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

@@ -1,0 +1,171 @@
+"""What one monitored ``lerobot-eval`` run does: build monitors, collect episodes, score them."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pfd_gym.calibration import CalibrationRecord, settings_for
+from pfd_gym.monitors import ACE, MONITORS, PFD, RND, PCAKMeans, Recorder, ReferenceSet, Sampling, score_rollouts
+from pfd_gym.wrapper import PFDMonitorVectorWrapper
+
+from .options import MonitorConfig
+
+
+@dataclass
+class Episode:
+    """One evaluated episode: where it ran, its outcome, its recording and raw scores per monitor."""
+
+    task_group: str
+    task_id: int
+    episode_ix: int
+    seed: int | None
+    success: bool
+    raw: dict[str, list[float]] = field(default_factory=dict)
+    recording: Any = None
+
+
+class EpisodeCollector(PFDMonitorVectorWrapper):
+    """Keeps each sub-env's first episode (lerobot's rollout discards the rest)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.first: dict[int, dict] = {}
+
+    def _episode_ended(self, index, summary):
+        if index not in self.first:
+            recording = self.monitor.finish(index) if isinstance(self.monitor, Recorder) else None
+            self.first[index] = {"summary": summary, "recording": recording}
+
+    def first_episodes(self) -> list[dict]:
+        """One entry per sub-env; sub-envs cut off by lerobot's step limit give what they have."""
+        out = []
+        for i in range(self.num_envs):
+            if i not in self.first:
+                self._episode_ended(i, self._summary(i))
+            out.append(self.first[i])
+        return out
+
+
+class MonitorSession:
+    def __init__(self, cfg: MonitorConfig):
+        self.cfg = cfg
+        self.episodes: list[Episode] = []
+        self.task: tuple[str, int] = ("", 0)
+        self._monitors: dict[str, Any] | None = None
+        self.threshold: float | None = None
+        self._policy = None
+
+    # ---- monitors
+    def build(self, name: str, policy):
+        c = self.cfg
+        if name == "pfd":
+            return PFD(policy, sigma=c.sigma, rank=c.rank, num_variants=c.num_variants, seed=c.seed)
+        if name == "sampling":
+            return Sampling(policy, num_samples=c.num_variants, seed=c.seed)
+        if name == "ace":
+            kind = {"positions": "delta", "scale": c.ace_scale} if c.ace_scale else {"positions": "absolute"}
+            return ACE(policy, num_samples=c.num_variants, seed=c.seed, **kind)
+        if name == "pca_kmeans":
+            return PCAKMeans(policy, n_components=c.n_components, n_clusters=c.n_clusters, seed=c.seed)
+        if name == "rnd":
+            return RND(policy, epochs=c.rnd_epochs, seed=c.seed)
+        raise ValueError(f"unknown monitor {name!r}; choose from {', '.join(MONITORS)}")
+
+    def monitors(self, policy) -> dict[str, Any]:
+        if self._monitors is None:
+            self._policy = policy
+            self._monitors = {name: self.build(name, policy) for name in self.cfg.names}
+            needing = [m for m in self._monitors.values() if m.requires_reference]
+            if needing:
+                if not self.cfg.reference:
+                    raise ValueError(
+                        f"--monitor {', '.join(m.name for m in needing)} needs a reference set: "
+                        f"--monitor.reference=<dir> (make one with --monitor.record_reference=<dir> on "
+                        f"successful in-distribution episodes)"
+                    )
+                reference = ReferenceSet.load(Path(self.cfg.reference) / "reference.pt")
+                for m in needing:
+                    m.fit(reference)
+            if self.cfg.calibration:
+                (only,) = self._monitors.values()
+                record = CalibrationRecord.load(self.cfg.calibration)
+                record.check(settings_for(only, self.cfg.window))
+                self.threshold = float(record.threshold)
+        return self._monitors
+
+    @property
+    def online(self) -> bool:
+        """One monitor scores while the episode runs; several score the recorded inputs afterwards."""
+        return len(self.cfg.names) == 1 and not self.cfg.record_reference
+
+    # ---- rollouts
+    def run_rollout(self, original_rollout, env, policy, seeds=None, **kwargs):
+        monitors = self.monitors(policy)
+        monitor = next(iter(monitors.values())) if self.online else Recorder(policy)
+        wrapped = EpisodeCollector(
+            env,
+            policy,
+            monitor,
+            threshold=self.threshold if self.threshold is not None else math.inf,
+            terminate_on_alarm=self.cfg.terminate_on_alarm,
+            window=self.cfg.window,
+        )
+        try:
+            ret = original_rollout(env=wrapped, policy=policy, seeds=seeds, **kwargs)
+        finally:
+            wrapped._finalizer()  # give the policy back; lerobot closes the env itself
+        done = ret["done"].to(int)
+        first_done = torch.argmax(done, dim=1)
+        steps = torch.arange(done.shape[1])[None]
+        success = ((ret["success"].bool()) & (steps <= first_done[:, None])).any(dim=1)
+        start = len([e for e in self.episodes if (e.task_group, e.task_id) == self.task])
+        for i, first in enumerate(wrapped.first_episodes()):
+            episode = Episode(
+                task_group=self.task[0],
+                task_id=self.task[1],
+                episode_ix=start + i,
+                seed=None if seeds is None else int(seeds[i]),
+                success=bool(success[i]),
+            )
+            if self.online:
+                episode.raw[monitor.name] = list(first["summary"]["raw_score_trace"])
+            else:
+                recording = first["recording"]
+                recording.success, recording.seed = episode.success, episode.seed
+                episode.recording = recording
+                for name, m in monitors.items():
+                    episode.raw[name] = [float(u) for u in score_rollouts(m, [recording])[0]]
+            self.episodes.append(episode)
+        return ret
+
+    def finish(self) -> None:
+        """Give the monitors' policy back untouched (nothing is attached between rollouts)."""
+        self._monitors = self._monitors or {}
+
+    def settings(self) -> dict[str, dict]:
+        return {name: settings_for(m, self.cfg.window) for name, m in (self._monitors or {}).items()}
+
+    def reference_set(self) -> ReferenceSet:
+        return ReferenceSet([e.recording for e in self.episodes if e.success and e.recording is not None])
+
+
+def as_float(x) -> float | None:
+    return None if x is None or (isinstance(x, float) and math.isnan(x)) else float(x)
+
+
+def to_jsonable(value):
+    if isinstance(value, dict):
+        return {k: to_jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [to_jsonable(v) for v in value]
+    if isinstance(value, float | np.floating):
+        return as_float(float(value))
+    if isinstance(value, np.integer):
+        return int(value)
+    return value
