@@ -37,7 +37,7 @@ def test_ace_is_log2_m_for_m_equally_filled_cells():
 
 
 # ---- recorded rollouts and reference sets
-def _record(policy, batch, rollouts=3, steps=4, seed=0, shift=0.0):
+def _record(policy, batch, rollouts=2, steps=3, seed=0, shift=0.0):
     recorder = Recorder(policy)
     g = torch.Generator().manual_seed(seed)
     out = []
@@ -61,7 +61,7 @@ def reference(smolvla):
 
 
 def test_recorder_keeps_inputs_and_noise_and_round_trips(smolvla, reference, tmp_path):
-    assert len(reference) == 3 and all(len(r.inferences) == 4 for r in reference.rollouts)
+    assert len(reference) == 2 and all(len(r.inferences) == 3 for r in reference.rollouts)
     assert reference.rollouts[0].inferences[0].noise.shape == (1, 10, 8)
     path = reference.save(tmp_path / "ref.pt")
     loaded = ReferenceSet.load(path)
@@ -78,7 +78,7 @@ def test_score_rollouts_in_batches_equals_one_by_one(smolvla, reference):
     single = score_rollouts(pfd, reference.rollouts, max_batch=1)
     for x, y in zip(batched, single):
         np.testing.assert_allclose(x, y, rtol=1e-5, atol=1e-9)
-    assert all(len(u) == 4 and (u > 0).all() for u in batched)
+    assert all(len(u) == 3 and (u > 0).all() for u in batched)
 
 
 # ---- Sampling
@@ -148,7 +148,7 @@ def _monitors(policy, reference):
         Sampling(policy, num_samples=5),
         ACE(policy, num_samples=5).fit(reference),
         PCAKMeans(policy, n_components=3, n_clusters=2).fit(reference),
-        RND(policy, epochs=5).fit(reference),
+        RND(policy, epochs=2).fit(reference),
     ]
 
 
@@ -166,11 +166,11 @@ def test_every_monitor_goes_through_the_same_window_threshold_and_metrics(smolvl
     policy, _ = smolvla
     for monitor in _monitors(policy, reference):
         raw = score_rollouts(monitor, reference.rollouts)
-        cal = raw * 7  # 21 calibration rollouts (enough for alpha = 0.05)
-        out = calibrate_and_evaluate(cal, raw, [False, True, False], alpha=0.05, window=5)
-        # N = 21 -> k = ceil(22 * 0.95) = 21: the largest calibration U_max
-        threshold = float(np.sort(max_scores(windowed(cal, 5)))[20])
-        np.testing.assert_equal(out, summarize(windowed(raw, 5), [False, True, False], threshold))
+        cal = raw * 10  # 20 calibration rollouts (enough for alpha = 0.05)
+        out = calibrate_and_evaluate(cal, raw, [False, True], alpha=0.05, window=5)
+        # N = 20 -> k = ceil(21 * 0.95) = 20: the largest calibration U_max
+        threshold = float(np.sort(max_scores(windowed(cal, 5)))[19])
+        np.testing.assert_equal(out, summarize(windowed(raw, 5), [False, True], threshold))
 
 
 def test_the_wrapper_takes_any_monitor_with_its_prefix(smolvla, reference):

@@ -5,7 +5,8 @@ only when ``lerobot-eval`` is given a ``--monitor`` option, runs the requested
 failure monitors on the evaluation episodes: ``--monitor pfd`` (also
 ``--monitor=pfd``, ``--monitor.type=pfd``, ``--monitor pfd,sampling,ace``) with
 settings ``--monitor.<name>=<value>`` (see :class:`options.MonitorConfig`).
-Without ``--monitor`` nothing but the env type is registered and
+Without ``--monitor`` nothing but the env type is registered (and pfd-gym's
+own shipped checkpoints are made loadable, see :mod:`.checkpoints`), and
 ``lerobot-eval`` behaves and writes exactly as without the plugin.
 """
 
@@ -41,4 +42,7 @@ def install(argv: list[str] | None = None) -> MonitorConfig | None:
 
 
 if _running_lerobot_eval():
+    from .checkpoints import fix_checkpoint_args
+
+    fix_checkpoint_args(sys.argv)
     install()

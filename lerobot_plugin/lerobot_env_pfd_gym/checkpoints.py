@@ -1,0 +1,64 @@
+"""Let ``lerobot-eval --policy.path=...`` load pfd-gym's shipped checkpoints from any directory.
+
+A shipped SmolVLA stores its VLM backbone as the repository-relative
+``pfd_gym/assets/tiny_smolvlm`` (no absolute path of the machine that trained
+it).  For such a checkpoint only, the plugin points the policy config and the
+tokenizer step at the installed package's copy; ``--policy.path=<name>`` also
+accepts a shipped checkpoint's name (e.g. ``smolvla_mw4``).  Any other policy
+path is left alone.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+
+def _policy_path_arg(argv: list[str]) -> tuple[int, str] | None:
+    for i, arg in enumerate(argv):
+        if arg.startswith("--policy.path="):
+            return i, arg.split("=", 1)[1]
+    return None
+
+
+def fix_checkpoint_args(argv: list[str]) -> bool:
+    """Rewrite ``argv`` in place for a pfd-gym checkpoint; True if it was one."""
+    found = _policy_path_arg(argv)
+    if found is None:
+        return False
+    from pfd_gym.policies import TINY_VLM_DIR
+    from pfd_gym.policies.checkpoints import VLM_PLACEHOLDER, list_reference_policies, reference_policy_dir
+
+    index, value = found
+    path = Path(value)
+    if not (path / "config.json").is_file() and value in list_reference_policies():
+        path = reference_policy_dir(value)
+        argv[index] = f"--policy.path={path}"
+    config = path / "config.json"
+    if not config.is_file():
+        return False
+    if json.loads(config.read_text()).get("vlm_model_name") != VLM_PLACEHOLDER:
+        return False
+    if not any(a.startswith("--policy.vlm_model_name") for a in argv):
+        argv.append(f"--policy.vlm_model_name={TINY_VLM_DIR}")
+    _point_tokenizer_at(str(TINY_VLM_DIR))
+    return True
+
+
+def _point_tokenizer_at(vlm_dir: str) -> None:
+    import lerobot.scripts.lerobot_eval as module
+
+    modules = [module]
+    main = sys.modules.get("__main__")
+    if getattr(getattr(main, "__spec__", None), "name", "") == "lerobot.scripts.lerobot_eval":
+        modules.append(main)
+    for mod in modules:
+        original = mod.make_pre_post_processors
+
+        def make_pre_post_processors(*args, _original=original, preprocessor_overrides=None, **kwargs):
+            overrides = dict(preprocessor_overrides or {})
+            overrides.setdefault("tokenizer_processor", {"tokenizer_name": vlm_dir})
+            return _original(*args, preprocessor_overrides=overrides, **kwargs)
+
+        mod.make_pre_post_processors = make_pre_post_processors
