@@ -10,8 +10,15 @@ from .factory import (
     tiny_smolvla_config,
     to_policy_batch,
 )
+from .checkpoints import (
+    CHECKPOINTS_DIR,
+    list_reference_policies,
+    load_reference_policy,
+    reference_policy_dir,
+)
 
 __all__ = [
+    "CHECKPOINTS_DIR",
     "IMAGE_KEY",
     "STATE_KEY",
     "TINY_VLM_DIR",
@@ -19,5 +26,8 @@ __all__ = [
     "make_processors",
     "tiny_act_config",
     "tiny_smolvla_config",
+    "list_reference_policies",
+    "load_reference_policy",
+    "reference_policy_dir",
     "to_policy_batch",
 ]

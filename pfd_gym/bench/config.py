@@ -1,0 +1,209 @@
+"""What one benchmark run is: policies, suites, set sizes, seeds, monitors (DESIGN.md sections 2-3).
+
+A :class:`BenchConfig` fixes every number a run depends on; two runs with the
+same config (and the same output directory) give the same files and numbers,
+whatever ``workers`` is.  ``QUICK`` is the README's configuration, ``FULL`` the
+one behind docs/benchmark.md.
+
+Seeds: episode ``e`` of the ``j``-th task of a suite uses env seed
+``id_seed_base + 1000 * j + e`` in the in-distribution pool (reference and
+calibration sets) and ``eval_seed_base + 1000 * j + e`` in the evaluation
+sets, the same seed under every shift (for a given seed, ``env`` and ``obj``
+show the scene of ``none`` with other looks).  Demonstrations use seeds below
+1,000,000 and `pfd-eval-success` seeds from 1,000,000, so the bench's scenes
+(from 2,000,000) are new to the policies and to the success table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from ..calibration import min_calibration_rollouts
+
+#: seeds per task in each range (as pfd_gym.evaluate_success)
+SEEDS_PER_TASK = 1000
+ID_SEED_BASE = 2_000_000
+EVAL_SEED_BASE = 3_000_000
+
+SHIFTS = ("pos", "env", "obj")  # the evaluation shifts of the main table
+ALL_SHIFTS = ("none", *SHIFTS)
+METHODS = ("pfd", "sampling", "ace", "pca_kmeans", "rnd")
+METHOD_LABELS = {"pfd": "PFD", "sampling": "Sampling", "ace": "ACE", "pca_kmeans": "PCA-KMeans", "rnd": "RND"}
+LABEL_RULES = ("env", "seed_parity")
+
+#: sigma grids of the in-distribution sweep, by lerobot policy type
+SIGMA_GRIDS: dict[str, tuple[float, ...]] = {
+    "smolvla": (0.02, 0.05, 0.1, 0.2, 0.5, 1.0),
+    "act": (0.01, 0.02, 0.05, 0.1, 0.2, 0.5),
+}
+DEFAULT_SIGMA_GRID = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+
+
+@dataclass
+class BenchConfig:
+    """One benchmark run.
+
+    Policies are names: a shipped checkpoint (``"smolvla_mw4"``, see
+    `pfd_gym.policies.checkpoints`), a checkpoint directory, or
+    ``"tiny-random-smolvla"`` / ``"tiny-random-act"`` (random weights, for
+    tests).  ``{suite}`` in a name is replaced by each suite's name.
+
+    Sets, per task of the suite: ``ref_per_task`` successful in-distribution
+    rollouts fit ACE / PCA-KMeans / RND, another ``cal_per_task`` calibrate the
+    conformal threshold (their total must reach the minimum of split
+    conformal, 19 for alpha = 0.05); ``eval_per_task`` seeds per shift are
+    evaluated.  The in-distribution pool runs seeds in order until each task
+    has ``ref_per_task + cal_per_task`` successes (at most
+    ``pool_max_per_task`` seeds); the first successes by seed go to the
+    reference set, the next to the calibration set.
+
+    ``label_rule="seed_parity"`` labels episodes by the parity of their seed
+    instead of the env's ``is_success``: only for exercising the protocol
+    with untrained policies; its numbers mean nothing.
+    """
+
+    name: str = "custom"
+    policies: list[str] = field(default_factory=lambda: ["smolvla_{suite}"])
+    suites: list[str] = field(default_factory=lambda: ["mw4"])
+    tasks: list[str] | None = None  # override the suite's tasks (tests, debugging)
+    shifts: list[str] = field(default_factory=lambda: list(ALL_SHIFTS))
+    strengths: dict[str, float] = field(default_factory=dict)  # default: the env's DEFAULT_STRENGTH
+    ref_per_task: int = 5
+    cal_per_task: int = 5
+    eval_per_task: int = 20
+    pool_max_per_task: int = 60
+    shard_size: int = 5
+    max_episode_steps: int = 200
+    image_size: int | None = None  # None: the checkpoint's training image size (else 64)
+    methods: list[str] = field(default_factory=lambda: list(METHODS))
+    num_variants: int = 5  # K of every method
+    rank: int = 64
+    window: int = 5
+    alpha: float = 0.05
+    sigma: Any = "auto"  # "auto" (argmax of the in-distribution sweep) or a float, or {policy: float}
+    sigma_grid: dict[str, list[float]] | list[float] | None = None  # by policy type, or one for all; None: SIGMA_GRIDS
+    sigma_sweep_policies: list[str] | None = None  # None: every policy
+    sigma_sensitivity: bool = False  # also score the grid on the shifted sets (reported, never used to choose)
+    k_ablation: list[int] = field(default_factory=lambda: [2, 3, 4, 5])
+    monitor_seed: int = 0
+    monitor_options: dict[str, dict] = field(default_factory=dict)  # extra kwargs per method
+    id_seed_base: int = ID_SEED_BASE
+    eval_seed_base: int = EVAL_SEED_BASE
+    label_rule: str = "env"
+    num_curves: int = 3  # failure score curves in the figure
+    figures: bool = True
+    threads: int = 1  # torch threads per job (part of the result: keep it fixed)
+    score_batch: int = 32
+
+    # ------------------------------------------------------------------ checks
+    def validate(self, num_tasks: int | None = None) -> None:
+        unknown = set(self.shifts) - set(ALL_SHIFTS)
+        if unknown:
+            raise ValueError(f"unknown shifts {sorted(unknown)}; valid: {', '.join(ALL_SHIFTS)}")
+        unknown = set(self.methods) - set(METHODS)
+        if unknown:
+            raise ValueError(f"unknown methods {sorted(unknown)}; valid: {', '.join(METHODS)}")
+        if "pfd" not in self.methods:
+            raise ValueError("methods must include 'pfd'")
+        if self.label_rule not in LABEL_RULES:
+            raise ValueError(f"label_rule must be one of {LABEL_RULES}, got {self.label_rule!r}")
+        for name in ("ref_per_task", "cal_per_task", "eval_per_task", "shard_size", "max_episode_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.pool_max_per_task < self.ref_per_task + self.cal_per_task:
+            raise ValueError("pool_max_per_task must be at least ref_per_task + cal_per_task")
+        if self.pool_max_per_task > SEEDS_PER_TASK or self.eval_per_task > SEEDS_PER_TASK:
+            raise ValueError(f"at most {SEEDS_PER_TASK} seeds per task and set")
+        if any(k < 2 for k in self.k_ablation):
+            raise ValueError("every K of the ablation must be >= 2")
+        if num_tasks is not None:
+            need = min_calibration_rollouts(self.alpha)
+            if self.cal_per_task * num_tasks < need:
+                raise ValueError(
+                    f"{self.cal_per_task} calibration rollouts per task x {num_tasks} tasks = "
+                    f"{self.cal_per_task * num_tasks} < {need}, the minimum of split conformal at "
+                    f"alpha={self.alpha}; use cal_per_task >= {math.ceil(need / num_tasks)}"
+                )
+
+    def policy_names(self, suite: str) -> list[str]:
+        return [p.replace("{suite}", suite) for p in self.policies]
+
+    def sweep_policy_names(self, suite: str) -> list[str]:
+        names = self.policies if self.sigma_sweep_policies is None else self.sigma_sweep_policies
+        return [p.replace("{suite}", suite) for p in names]
+
+    def sigma_for(self, policy: str):
+        if isinstance(self.sigma, dict):
+            return self.sigma.get(policy, "auto")
+        return self.sigma
+
+    def grid_for(self, policy_type: str) -> list[float]:
+        if isinstance(self.sigma_grid, list | tuple):
+            return [float(s) for s in self.sigma_grid]
+        grids = self.sigma_grid or {}
+        return list(grids.get(policy_type) or SIGMA_GRIDS.get(policy_type, DEFAULT_SIGMA_GRID))
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict) -> "BenchConfig":
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
+
+    def replace(self, **changes) -> "BenchConfig":
+        return dataclasses.replace(self, **changes)
+
+
+def id_seed(config: BenchConfig, task_index: int, episode: int) -> int:
+    return config.id_seed_base + SEEDS_PER_TASK * task_index + episode
+
+
+def eval_seed(config: BenchConfig, task_index: int, episode: int) -> int:
+    return config.eval_seed_base + SEEDS_PER_TASK * task_index + episode
+
+
+#: Shift strengths of the benchmark: ``pos`` at 0.5 (the reference SmolVLA
+#: succeeds in about half of the episodes; at the env's default 1.0 in about one
+#: in ten, which leaves too few successes to measure detection), ``env`` and
+#: ``obj`` at the env's defaults (1.0).  Chosen on success rates only.
+STRENGTHS = {"pos": 0.5, "env": 1.0, "obj": 1.0}
+
+#: The README's command: one suite, the SmolVLA reference policy, small sets
+#: (reference 2 and calibration 5 per task: 20 calibration rollouts on mw4,
+#: the minimum of 19 for alpha = 0.05 plus one), 5 evaluation seeds per task and
+#: shift (20 per shift), sigma fixed at SmolVLA's preset, no sweep, no K
+#: ablation.
+QUICK = BenchConfig(
+    name="quick",
+    policies=["smolvla_{suite}"],
+    suites=["mw4"],
+    strengths=dict(STRENGTHS),
+    ref_per_task=2,
+    cal_per_task=5,
+    eval_per_task=5,
+    sigma=0.1,
+    sigma_sweep_policies=[],
+    k_ablation=[],
+)
+
+#: docs/benchmark.md: both reference policies, the paper's 5 + 5 rollouts per
+#: task, 20 evaluation seeds per task and shift (80 per shift on mw4), the sigma
+#: sweep on in-distribution data for both policies, the K ablation.
+FULL = BenchConfig(
+    name="full",
+    policies=["smolvla_{suite}", "act_{suite}"],
+    suites=["mw4"],
+    strengths=dict(STRENGTHS),
+    ref_per_task=5,
+    cal_per_task=5,
+    eval_per_task=20,
+    sigma="auto",
+    sigma_sensitivity=True,
+    k_ablation=[2, 3, 4, 5],
+)
+
+PRESETS = {"quick": QUICK, "full": FULL}

@@ -1,0 +1,144 @@
+"""The benchmark's figures (PNG): score curves next to frames, AUROC against K and against sigma."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .config import METHOD_LABELS
+from .report import PAPER
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _frames(root: Path, curve: dict) -> np.ndarray | None:
+    from .jobs import load_shard
+
+    rollouts = load_shard(root / curve["shard"], [curve["seed"]])
+    if not rollouts:
+        return None
+    frames = rollouts[0].meta.get("frames")
+    return None if frames is None or len(frames) == 0 else np.asarray(frames)
+
+
+def score_curves(results: dict, root: Path, path: Path, frames_per_row: int = 4) -> Path | None:
+    """One row per failure: U_t with the threshold and the first crossing, then frames of the episode."""
+    rows = [(key, c) for key, run in results["policies"].items() for c in run.get("curves", [])]
+    if not rows:
+        return None
+    plt = _plt()
+    fig = plt.figure(figsize=(3.2 + 1.5 * frames_per_row, 2.1 * len(rows)), dpi=120)
+    grid = fig.add_gridspec(len(rows), 1 + frames_per_row, width_ratios=[2.6] + [1] * frames_per_row)
+    for i, (key, c) in enumerate(rows):
+        trace = np.asarray(c["trace"])
+        t = np.arange(1, len(trace) + 1)
+        ax = fig.add_subplot(grid[i, 0])
+        ax.plot(t, trace, color="C0", lw=1.5, label="U_t (PFD)")
+        ax.axhline(c["threshold"], color="C3", ls="--", lw=1, label="threshold")
+        if c["first_alarm"] is not None:
+            ax.axvline(c["first_alarm"], color="C3", lw=0.8, alpha=0.6)
+            ax.plot([c["first_alarm"]], [trace[c["first_alarm"] - 1]], "o", color="C3", ms=5, label="first alarm")
+        ax.set_title(f"{key}: {c['task']} [{c['shift']}] seed {c['seed']}", fontsize=7)
+        ax.set_xlabel("inference t", fontsize=7)
+        ax.tick_params(labelsize=6)
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(-2, 3))
+        ax.yaxis.get_offset_text().set_fontsize(6)
+        if i == 0:
+            ax.legend(fontsize=6, loc="upper left")
+        frames = _frames(root, c)
+        if frames is None:
+            continue
+        T = len(frames)
+        picks = {1, T}
+        if c["first_alarm"] is not None:
+            picks.add(int(c["first_alarm"]))
+        for x in np.linspace(1, T, frames_per_row + 2).round().astype(int)[1:-1]:
+            if len(picks) < min(frames_per_row, T):
+                picks.add(int(x))
+        for j, tt in enumerate(sorted(picks)[:frames_per_row]):
+            fa = fig.add_subplot(grid[i, 1 + j])
+            fa.imshow(frames[tt - 1])
+            alarm = c["first_alarm"] is not None and tt == c["first_alarm"]
+            fa.set_title(f"t={tt}" + (" (alarm)" if alarm else ""), fontsize=7, color="C3" if alarm else "black")
+            fa.axis("off")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def k_ablation(results: dict, path: Path) -> Path | None:
+    runs = [(key, run) for key, run in results["policies"].items() if any(run.get("k_ablation", {}).values())]
+    if not runs:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(4.6, 3.2), dpi=120)
+    for i, (key, run) in enumerate(runs):
+        for j, (method, per_k) in enumerate(run["k_ablation"].items()):
+            ks = sorted(int(k) for k in per_k)
+            ax.plot(ks, [per_k[str(k)]["average"] for k in ks], marker="o", color=f"C{2 * i + j}",
+                    label=f"{METHOD_LABELS[method]} ({key})")
+    paper = PAPER["k_ablation"]["pfd"]
+    ks = sorted(int(k) for k in paper)
+    ax.plot(ks, [paper[str(k)] for k in ks], ls="--", color="gray", marker="x", label="PFD (paper's, LIBERO-PRO)")
+    ax.set_xlabel("K (variants / samples)")
+    ax.set_ylabel("AUROC (average over shifts)")
+    ax.set_xticks(ks)
+    ax.legend(fontsize=6)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def sigma_sweep(results: dict, path: Path) -> Path | None:
+    runs = [(key, run) for key, run in results["policies"].items()
+            if run["sigma_selection"].get("sweep") or run.get("sigma_sensitivity")]
+    if not runs:
+        return None
+    plt = _plt()
+    fig, ax = plt.subplots(figsize=(5.2, 3.4), dpi=120)
+    for i, (key, run) in enumerate(runs):
+        sel = run["sigma_selection"]
+        if sel.get("sweep"):
+            sig = [float(s) for s in sel["sweep"]]
+            auc = [r["auroc"] for r in sel["sweep"].values()]
+            n = sel.get("set", {})
+            ax.plot(sig, auc, marker="o", color=f"C{i}",
+                    label=f"{key}: in-distribution ({n.get('failures', '?')} failures)")
+        sens = run.get("sigma_sensitivity")
+        if sens:
+            ax.plot([float(s) for s in sens], [v["average"] for v in sens.values()], ls="--", marker=".",
+                    color=f"C{i}", alpha=0.7, label=f"{key}: shifted sets (sensitivity only)")
+        used = float(run["sigma"])
+        ax.axvline(used, color=f"C{i}", lw=0.8, alpha=0.5)
+    ax.set_xscale("log")
+    ax.set_xlabel("sigma")
+    ax.set_ylabel("AUROC on in-distribution rollouts")
+    ax.set_title("PFD AUROC against sigma (vertical line: the sigma used)", fontsize=8)
+    ax.legend(fontsize=6)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+    return path
+
+
+def make_all(results: dict, root: Path, out_dir: Path, prefix: str = "bench_") -> list[Path]:
+    out_dir.mkdir(parents=True, exist_ok=True)
+    made = [
+        score_curves(results, root, out_dir / f"{prefix}score_curves.png"),
+        k_ablation(results, out_dir / f"{prefix}k_ablation.png"),
+        sigma_sweep(results, out_dir / f"{prefix}sigma.png"),
+    ]
+    return [p for p in made if p is not None]

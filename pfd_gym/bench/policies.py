@@ -1,0 +1,124 @@
+"""Policies by name: shipped reference checkpoints, or tiny random-weight ones for tests."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+#: random-weight policies (seeded, identical in every process); for tests and smoke runs
+TINY_RANDOM = ("tiny-random-smolvla", "tiny-random-act")
+#: executed actions per chunk of the tiny random policies (as the reference policies: 5 of 10)
+TINY_CHUNK, TINY_N_ACTION_STEPS = 10, 5
+
+_CACHE: dict[str, "LoadedPolicy"] = {}
+
+
+@dataclass
+class LoadedPolicy:
+    name: str
+    policy: Any
+    preprocessor: Any
+    postprocessor: Any
+    type: str
+    image_size: int = 64
+    training: dict = field(default_factory=dict)
+
+    @property
+    def stochastic(self) -> bool:
+        from ..perturb.adapters import adapter_for
+
+        return adapter_for(self.policy).stochastic
+
+
+def _tiny(name: str):
+    import torch
+
+    from ..policies import make_policy_from_config, make_processors, tiny_act_config, tiny_smolvla_config
+
+    make = tiny_smolvla_config if name == "tiny-random-smolvla" else tiny_act_config
+    config = make(chunk_size=TINY_CHUNK, n_action_steps=TINY_N_ACTION_STEPS)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(0)
+        policy = make_policy_from_config(config)
+    policy.eval()
+    pre, post = make_processors(config)
+    return policy, pre, post, {}
+
+
+def load_policy(name: str) -> LoadedPolicy:
+    """The policy ``name`` (cached per process), in eval mode on the CPU."""
+    if name in _CACHE:
+        return _CACHE[name]
+    from ..perturb.targets import policy_type
+
+    if name in TINY_RANDOM:
+        policy, pre, post, training = _tiny(name)
+    else:
+        try:
+            from ..policies.checkpoints import load_reference_policy, training_record
+        except ImportError as exc:  # pragma: no cover - until the checkpoints module lands
+            raise ValueError(f"cannot load reference policy {name!r}: {exc}") from exc
+        try:
+            policy, pre, post = load_reference_policy(name)
+        except ValueError as exc:
+            raise ValueError(f"{exc}; or one of {', '.join(TINY_RANDOM)} (random weights, for tests)") from None
+        training = training_record(name)
+    loaded = LoadedPolicy(
+        name=name,
+        policy=policy,
+        preprocessor=pre,
+        postprocessor=post,
+        type=policy_type(policy) or type(policy).__name__,
+        image_size=int(training.get("image_size") or 64),
+        training=training,
+    )
+    _CACHE[name] = loaded
+    return loaded
+
+
+def _step_stats(pipeline, key: str) -> dict | None:
+    for step in getattr(pipeline, "steps", []):
+        stats = getattr(step, "_tensor_stats", None) or getattr(step, "stats", None) or {}
+        if key in stats and "mean" in stats[key] and "std" in stats[key]:
+            entry = stats[key]
+            return {k: np.asarray(_numpy(entry[k]), dtype=np.float64) for k in ("mean", "std")}
+    return None
+
+
+def _numpy(value):
+    try:
+        return value.detach().cpu().numpy()
+    except AttributeError:
+        return np.asarray(value)
+
+
+def _mean_std(pipeline, feature_type) -> bool:
+    for step in getattr(pipeline, "steps", []):
+        norm_map = getattr(step, "norm_map", None)
+        if norm_map:
+            mode = norm_map.get(feature_type)
+            return mode is not None and str(getattr(mode, "value", mode)).upper() == "MEAN_STD"
+    return False
+
+
+def normalizer_stats(loaded: LoadedPolicy) -> dict[str, dict | None]:
+    """Mean / std of ``action`` and ``observation.state`` from the policy's processors.
+
+    These undo the policy's MEAN_STD normalisation for ACE's positions.  A
+    policy without statistics (the random tiny ones: their processors hold
+    none and pass values through) gives ``None``.
+    """
+    from lerobot.configs import FeatureType
+
+    out = {}
+    for key, ftype in (("action", FeatureType.ACTION), ("observation.state", FeatureType.STATE)):
+        stats = _step_stats(loaded.postprocessor, key) or _step_stats(loaded.preprocessor, key)
+        pipeline = loaded.postprocessor if key == "action" else loaded.preprocessor
+        if stats is not None and not _mean_std(pipeline, ftype):
+            raise ValueError(
+                f"{loaded.name}: {key} is not MEAN_STD-normalised; ACE's delta positions need mean/std statistics"
+            )
+        out[key] = None if stats is None else {k: v.tolist() for k, v in stats.items()}
+    return out

@@ -1,0 +1,310 @@
+"""Tables of the paper from a benchmark's results: bold best, underlined second, averages.
+
+Detection time follows DESIGN.md section 2 item 9: shown in parentheses and
+left out of averages when TPR < 0.4 or TNR < 0.4
+(`pfd_gym.metrics.format_detection_time`).  Higher is better for AUROC and
+balanced accuracy, lower (earlier) for detection time; only reportable
+detection times compete for bold and underline.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from ..metrics import detection_time_is_reportable, format_detection_time
+from .config import METHOD_LABELS, SHIFTS
+
+#: The paper's own numbers (PFD on LIBERO-PRO with pi0.5, K = 5; DESIGN.md section 6). Theirs, not ours.
+PAPER = {
+    "setting": "LIBERO-PRO, pi0.5, K = 5 (the PFD paper)",
+    "average": {
+        "pfd": {"auroc": 0.866, "balanced_accuracy": 0.760, "detection_time": 55.65},
+        "sampling": {"auroc": 0.814, "balanced_accuracy": 0.712, "detection_time": 49.34},
+        "ace": {"auroc": 0.843, "balanced_accuracy": 0.706, "detection_time": 56.81},
+        "rnd": {"auroc": 0.736, "balanced_accuracy": 0.630, "detection_time": None},
+        "pca_kmeans": {"auroc": 0.625, "balanced_accuracy": 0.568, "detection_time": None},
+    },
+    "k_ablation": {"pfd": {"2": 0.852, "3": 0.860, "4": 0.863, "5": 0.866}},
+}
+
+SHIFT_LABELS = {"none": "none (in-distribution)", "pos": "position", "env": "environment", "obj": "object"}
+
+
+def _nanmean(values) -> float:
+    vals = [v for v in values if v is not None and not math.isnan(v)]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def average(metrics: dict[str, dict], shifts) -> dict[str, float]:
+    """Mean over shifts of AUROC and balanced accuracy; detection time over reportable shifts only."""
+    rows = [metrics[s] for s in shifts if s in metrics]
+    dts = [r["detection_time"] for r in rows if detection_time_is_reportable(r["tpr"], r["tnr"])]
+    return {
+        "auroc": _nanmean(r["auroc"] for r in rows),
+        "balanced_accuracy": _nanmean(r["balanced_accuracy"] for r in rows),
+        "detection_time": _nanmean(dts),
+        "detection_time_shifts": len([d for d in dts if not math.isnan(d)]),
+        "shifts": [s for s in shifts if s in metrics],
+    }
+
+
+def assemble(results: dict) -> dict:
+    """Add averages (per policy over the shifted sets, and over suites per policy family)."""
+    for run in results["policies"].values():
+        shifts = [s for s in SHIFTS if any(s in m["metrics"] for m in run["methods"].values())]
+        run["shifts"] = shifts
+        for method in run["methods"].values():
+            method["average"] = average(method["metrics"], shifts)
+        for per_shift in run.get("sigma_sensitivity", {}).values():
+            per_shift["average"] = _nanmean(per_shift.get(s, float("nan")) for s in shifts)
+        for method, ks in run["k_ablation"].items():
+            for k, per_shift in ks.items():
+                per_shift["average"] = _nanmean(per_shift.get(s, float("nan")) for s in shifts)
+    results["paper"] = PAPER
+    return results
+
+
+# --------------------------------------------------------------------------- formatting
+def _fmt(value, digits=3) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{value:.{digits}f}"
+
+
+def _mark(cells: list[dict], higher_better: bool) -> None:
+    """Bold the best, underline the second best of a column (by the displayed value)."""
+    scored = [c for c in cells if c.get("rank_value") is not None]
+    values = sorted({c["rank_value"] for c in scored}, reverse=higher_better)
+    for c in scored:
+        if values and c["rank_value"] == values[0]:
+            c["text"] = f"**{c['text']}**"
+        elif len(values) > 1 and c["rank_value"] == values[1]:
+            c["text"] = f"<u>{c['text']}</u>"
+
+
+def _cell(value, digits=3, rankable=True) -> dict:
+    text = _fmt(value, digits)
+    ok = rankable and text != "-"
+    return {"text": text, "rank_value": round(value, digits) if ok else None}
+
+
+def _dt_cell(row: dict) -> dict:
+    text = format_detection_time(row["detection_time"], row["tpr"], row["tnr"])
+    ok = text != "-" and not text.startswith("(")
+    return {"text": text, "rank_value": round(row["detection_time"], 2) if ok else None}
+
+
+def _table(header: list[str], rows: list[list[dict]], directions: list[bool | None]) -> str:
+    for col, direction in enumerate(directions):
+        if direction is not None:
+            _mark([r[col] for r in rows], direction)
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(c["text"] for c in r) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def _label(method: str) -> dict:
+    return {"text": METHOD_LABELS.get(method, method), "rank_value": None}
+
+
+def main_table(run: dict, methods: list[str]) -> str:
+    """Per shift AUROC / Bal. Acc. / Det. Time for every method, then the averages."""
+    shifts = run["shifts"]
+    header = ["method"]
+    for s in shifts:
+        header += [f"{s} AUROC", f"{s} Bal.Acc.", f"{s} Det.T."]
+    header += ["Avg AUROC", "Avg Bal.Acc.", "Avg Det.T."]
+    directions: list[bool | None] = [None] + [True, True, False] * (len(shifts) + 1)
+    rows = []
+    for method in methods:
+        if method in run.get("not_applicable", {}):
+            rows.append([_label(method)] + [{"text": "n/a", "rank_value": None}] * (3 * len(shifts) + 3))
+            continue
+        if method not in run["methods"]:
+            continue
+        m = run["methods"][method]
+        row = [_label(method)]
+        for s in shifts:
+            r = m["metrics"][s]
+            row += [_cell(r["auroc"]), _cell(r["balanced_accuracy"]), _dt_cell(r)]
+        a = m["average"]
+        row += [_cell(a["auroc"]), _cell(a["balanced_accuracy"]), _cell(a["detection_time"], 2)]
+        rows.append(row)
+    return _table(header, rows, directions)
+
+
+def none_table(run: dict, methods: list[str]) -> str | None:
+    if not any("none" in m["metrics"] for m in run["methods"].values()):
+        return None
+    header = ["method", "AUROC", "Bal.Acc.", "TPR", "TNR", "Det.T."]
+    rows = []
+    for method in methods:
+        m = run["methods"].get(method)
+        if m is None or "none" not in m["metrics"]:
+            continue
+        r = m["metrics"]["none"]
+        rows.append([_label(method), _cell(r["auroc"]), _cell(r["balanced_accuracy"]), _cell(r["tpr"], 2, False),
+                     _cell(r["tnr"], 2, False), _dt_cell(r)])
+    return _table(header, rows, [None, True, True, None, None, False])
+
+
+def sets_table(run: dict) -> str:
+    header = ["set", "strength", "rollouts", "successes", "failures", "success rate"]
+    rows = []
+    for name in ("reference", "calibration", "none", *SHIFTS):
+        s = run["sets"].get(name)
+        if s is None:
+            continue
+        rate = s["successes"] / s["rollouts"] if s["rollouts"] else float("nan")
+        strength = "-" if s["strength"] is None else f"{s['strength']:g}"
+        rows.append([{"text": t, "rank_value": None} for t in
+                     (name, strength, str(s["rollouts"]), str(s["successes"]), str(s["failures"]), f"{100 * rate:.0f}%")])
+    return _table(header, rows, [None] * len(header))
+
+
+def k_table(run: dict) -> str | None:
+    ks = run.get("k_ablation") or {}
+    if not any(ks.values()):
+        return None
+    all_k = sorted({int(k) for v in ks.values() for k in v})
+    header = ["method"] + [f"K={k}" for k in all_k]
+    rows = []
+    for method, per_k in ks.items():
+        rows.append([_label(method)] + [_cell(per_k.get(str(k), {}).get("average", float("nan"))) for k in all_k])
+    for method, per_k in PAPER["k_ablation"].items():
+        rows.append([{"text": f"{METHOD_LABELS[method]} (paper's, LIBERO-PRO)", "rank_value": None}]
+                    + [{"text": _fmt(per_k.get(str(k))), "rank_value": None} for k in all_k])
+    return _table(header, rows, [None] * len(header))
+
+
+def sigma_table(run: dict) -> str | None:
+    info = run.get("sigma_selection", {})
+    sweep = info.get("sweep") or {}
+    if not sweep:
+        return None
+    header = ["sigma", "AUROC (none)", "Bal.Acc. (none)", "failures / successes"]
+    rows = []
+    for sigma, r in sweep.items():
+        mark = " (chosen)" if float(sigma) == float(info.get("chosen", math.nan)) else ""
+        rows.append([{"text": f"{float(sigma):g}{mark}", "rank_value": None}, _cell(r["auroc"]),
+                     _cell(r["balanced_accuracy"]),
+                     {"text": f"{r['num_failures']} / {r['num_successes']}", "rank_value": None}])
+    return _table(header, rows, [None, True, True, None])
+
+
+def sensitivity_table(run: dict) -> str | None:
+    sens = run.get("sigma_sensitivity")
+    if not sens:
+        return None
+    shifts = run["shifts"]
+    header = ["sigma"] + [f"{s} AUROC" for s in shifts] + ["Avg AUROC"]
+    rows = []
+    for sigma, per_shift in sens.items():
+        mark = " (used)" if float(sigma) == float(run["sigma"]) else ""
+        rows.append([{"text": f"{float(sigma):g}{mark}", "rank_value": None}]
+                    + [_cell(per_shift.get(s, float("nan"))) for s in shifts] + [_cell(per_shift["average"])])
+    return _table(header, rows, [None] + [True] * (len(shifts) + 1))
+
+
+def paper_table(results: dict, methods: list[str]) -> str:
+    """Our averages per policy beside the paper's own (LIBERO-PRO, pi0.5) -- theirs, clearly labelled."""
+    runs = list(results["policies"].items())
+    header = ["method"]
+    for key, _ in runs:
+        header += [f"ours {key} AUROC", "Bal.Acc.", "Det.T."]
+    header += ["paper's AUROC", "paper's Bal.Acc.", "paper's Det.T."]
+    rows = []
+    for method in methods:
+        row = [_label(method)]
+        for _, run in runs:
+            m = run["methods"].get(method)
+            if m is None:
+                row += [{"text": "n/a", "rank_value": None}] * 3
+            else:
+                a = m["average"]
+                row += [{"text": _fmt(a["auroc"]), "rank_value": None},
+                        {"text": _fmt(a["balanced_accuracy"]), "rank_value": None},
+                        {"text": _fmt(a["detection_time"], 2), "rank_value": None}]
+        p = PAPER["average"].get(method, {})
+        row += [{"text": _fmt(p.get("auroc")), "rank_value": None},
+                {"text": _fmt(p.get("balanced_accuracy")), "rank_value": None},
+                {"text": _fmt(p.get("detection_time"), 2), "rank_value": None}]
+        rows.append(row)
+    return _table(header, rows, [None] * len(header))
+
+
+def markdown(results: dict, command: str | None = None) -> str:
+    """Every table of a run as one Markdown document."""
+    cfg = results["config"]
+    methods = list(cfg["methods"])
+    out = [f"# pfd-bench results ({cfg['name']})", ""]
+    if command:
+        out += ["```bash", command, "```", ""]
+    out += [
+        f"alpha = {cfg['alpha']}, K = {cfg['num_variants']}, window T_w = {cfg['window']}, rank r = {cfg['rank']}, "
+        f"max {cfg['max_episode_steps']} env steps per episode; reference / calibration: {cfg['ref_per_task']} / "
+        f"{cfg['cal_per_task']} successful in-distribution rollouts per task; {cfg['eval_per_task']} evaluation "
+        f"seeds per task and shift; seeds from {cfg['id_seed_base']} (in-distribution pool) and "
+        f"{cfg['eval_seed_base']} (evaluation); monitor seed {cfg['monitor_seed']}"
+        + ("; **labels by seed parity (a protocol test: the numbers mean nothing)**"
+           if cfg["label_rule"] == "seed_parity" else "") + ".",
+        "",
+        "Bold: best, underlined: second (by the shown value); detection time (% of the episode's inferences at "
+        "the first alarm, lower is earlier) in parentheses and left out of the average when TPR < 0.4 or "
+        "TNR < 0.4; n/a: the method does not apply (Sampling and ACE need a stochastic policy).",
+        "",
+    ]
+    for key, run in results["policies"].items():
+        sel = run["sigma_selection"]
+        out += [f"## {key}", "",
+                f"Policy `{run['policy']}` ({run['policy_type']}), suite `{run['suite']}` "
+                f"({', '.join(run['tasks'])}); PFD sigma = {run['sigma']:g} ({sel['rule']}).", ""]
+        out += ["### Failure detection under shift", "", main_table(run, methods), ""]
+        t = none_table(run, methods)
+        if t:
+            out += ["### In-distribution (natural failures; sigma is chosen here; not in the averages)", "", t, ""]
+        out += ["### Sets", "", sets_table(run), ""]
+        t = k_table(run)
+        if t:
+            out += ["### AUROC against K (average over the shifts)", "", t, ""]
+        t = sigma_table(run)
+        if t:
+            out += ["### AUROC against sigma (in-distribution set)", "", t, ""]
+        t = sensitivity_table(run)
+        if t:
+            out += ["### Sensitivity: PFD's AUROC on the shifted sets against sigma (reported, never used to "
+                    "choose sigma)", "", t, ""]
+    out += ["## Beside the paper's own numbers", "",
+            f"Averages over the shifts. The paper's columns are **theirs** ({PAPER['setting']}), not a run of "
+            "this benchmark: another simulator, other tasks, a 3B-parameter policy.", "",
+            paper_table(results, methods), ""]
+    timing = results.get("timing", {})
+    if timing:
+        out += [f"Wall time {timing['wall_seconds']:.0f} s with {timing['workers']} worker(s); jobs computed: "
+                + ", ".join(f"{k} {v}" for k, v in sorted(timing["jobs_computed"].items())) + ".", ""]
+    return "\n".join(out)
+
+
+def summary_table(results: dict) -> str:
+    """The main table(s) only, for the terminal."""
+    methods = list(results["config"]["methods"])
+    parts = []
+    for key, run in results["policies"].items():
+        parts += [f"{key} (sigma {run['sigma']:g})", "", main_table(run, methods), ""]
+    return "\n".join(parts)
+
+
+def to_jsonable(obj: Any, nan_to_none: bool = False) -> Any:
+    """Plain JSON types; with ``nan_to_none`` NaN becomes null (strict JSON)."""
+    if isinstance(obj, dict):
+        return {str(k): to_jsonable(v, nan_to_none) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [to_jsonable(v, nan_to_none) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if nan_to_none and isinstance(obj, float) and math.isnan(obj):
+        return None
+    return obj

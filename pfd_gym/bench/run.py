@@ -1,0 +1,43 @@
+"""Run a benchmark and write its files: results.json (every number), results.md (the tables), PNGs."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .config import BenchConfig
+from .report import markdown, to_jsonable
+from .runner import Bench
+from .store import write_json
+
+
+def run_benchmark(config: BenchConfig, out: str | Path, workers: int = 1, progress: bool = True,
+                  command: str | None = None, log=None, part: tuple[int, int] | None = None) -> dict:
+    """Run (or resume) ``config`` in ``out``; returns the results (also in ``out/results.json``).
+
+    ``part=(i, n)`` runs only part i of n of every stage's shards and raises
+    `PartPending` until the other parts' files are there (n machines sharing
+    ``out``); the run that finds every shard writes the results.
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    bench = Bench(config, out, workers=workers, progress=progress, log=log, part=part)
+    results = bench.run()
+    results["command"] = command
+    figures = []
+    if config.figures:
+        from .figures import make_all
+
+        figures = [p.name for p in make_all(results, out, out)]
+    results["figures"] = figures
+    results = to_jsonable(results)
+    write_json(out / "results.json", to_jsonable(results, nan_to_none=True))
+    (out / "results.md").write_text(markdown(results, command) + "".join(
+        f"\n![{name}]({name})\n" for name in figures))
+    results["_computed"] = {k: list(v) for k, v in bench.executor.computed.items()}
+    return results
+
+
+def load_results(out: str | Path) -> dict:
+    """results.json of a finished run (missing numbers, NaN in memory, are null there)."""
+    return json.loads((Path(out) / "results.json").read_text())

@@ -1,0 +1,248 @@
+"""Success rates of the reference policies per suite and shift, as a Markdown table.
+
+    pfd-eval-success --policies smolvla_mw4,act_mw4 --suite mw4 --episodes 60
+    pfd-eval-success --policies smolvla_mw4 --shifts none,pos --strength pos=0.5 --episodes 20
+
+``--episodes`` is per suite and shift, split evenly over the suite's tasks
+(rounded up). Episode ``e`` of the ``j``-th task of the suite uses env seed
+``first_seed + 1000 * j + e`` (default first seed 1_000_000, disjoint from the
+demonstration seeds of `pfd_gym.data.record`) under every shift, so for a given
+seed ``env`` and ``obj`` show the scene of ``none`` with other looks. The
+policy's own randomness (SmolVLA's flow-matching noise) is seeded with the
+same number through ``torch.manual_seed`` at every reset.
+
+Prints one table of suite averages (policy x shift) and one per-task table,
+and with ``--json`` writes every episode's outcome.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+import warnings
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+#: First evaluation seed (demonstrations use seeds below 1_000_000).
+EVAL_SEED_BASE = 1_000_000
+_SEEDS_PER_TASK = 1000
+SHIFT_ORDER = ("none", "pos", "env", "obj")
+
+_POLICY_CACHE: dict = {}
+
+
+def eval_seed(task_number: int, episode: int, first_seed: int = EVAL_SEED_BASE) -> int:
+    """Env seed of evaluation `episode` of the `task_number`-th task of a suite."""
+    return first_seed + _SEEDS_PER_TASK * task_number + episode
+
+
+def _get_policy(name: str):
+    if name not in _POLICY_CACHE:
+        from pfd_gym.policies.checkpoints import load_reference_policy
+
+        _POLICY_CACHE[name] = load_reference_policy(name)
+    return _POLICY_CACHE[name]
+
+
+def run_episode(env, policy, preprocessor, postprocessor, seed: int) -> tuple[bool, int]:
+    """One closed-loop episode of a lerobot policy on a pfd_gym env; (success, steps)."""
+    import torch
+
+    from pfd_gym.policies import to_policy_batch
+
+    obs, info = env.reset(seed=seed)
+    policy.reset()
+    torch.manual_seed(seed)
+    task = env.unwrapped.task_description
+    steps = 0
+    success = False
+    while True:
+        batch = to_policy_batch({k: v[None] for k, v in obs.items()}, preprocessor, task)
+        with torch.inference_mode():
+            action = postprocessor(policy.select_action(batch))
+        obs, _, terminated, truncated, info = env.step(action[0].cpu().numpy())
+        steps += 1
+        success = success or bool(info["is_success"])
+        if terminated or truncated:
+            return success, steps
+
+
+def evaluate_job(job: dict) -> dict:
+    """Evaluate one (policy, task, shift) over its seeds; returns per-episode results."""
+    import gymnasium as gym
+    import torch
+
+    import pfd_gym.envs  # noqa: F401
+
+    warnings.filterwarnings("ignore")
+    torch.set_num_threads(job["threads"])
+    policy, pre, post = _get_policy(job["policy"])
+    env = gym.make(
+        "pfd_gym/MetaWorld-v0",
+        task=job["task"],
+        shift=job["shift"],
+        strength=job["strength"],
+        image_size=job["image_size"],
+        max_episode_steps=job["max_episode_steps"],
+    )
+    results = []
+    try:
+        for seed in job["seeds"]:
+            ok, steps = run_episode(env, policy, pre, post, seed)
+            results.append({"seed": seed, "success": ok, "steps": steps})
+    finally:
+        env.close()
+    return {**{k: v for k, v in job.items() if k != "seeds"}, "episodes": results}
+
+
+def evaluate(
+    policies: list[str],
+    suite: str = "mw4",
+    shifts: list[str] = list(SHIFT_ORDER),
+    episodes: int = 60,
+    strengths: dict[str, float] | None = None,
+    first_seed: int = EVAL_SEED_BASE,
+    max_episode_steps: int = 200,
+    workers: int = 1,
+    threads: int = 1,
+    progress: bool = True,
+) -> list[dict]:
+    """Run every (policy, shift, task) job; returns the job results (see `evaluate_job`)."""
+    from tqdm import tqdm
+
+    from pfd_gym.envs import DEFAULT_STRENGTH, suite_tasks
+    from pfd_gym.policies.checkpoints import training_record
+
+    tasks = suite_tasks(suite)
+    per_task = math.ceil(episodes / len(tasks))
+    strengths = dict(strengths or {})
+    jobs = []
+    for name in policies:
+        image_size = 64
+        rec = training_record(name)
+        if rec.get("image_size"):
+            image_size = int(rec["image_size"])
+        for shift in shifts:
+            strength = 0.0 if shift == "none" else strengths.get(shift, DEFAULT_STRENGTH[shift])
+            for j, task in enumerate(tasks):
+                jobs.append(
+                    dict(
+                        policy=name,
+                        suite=suite,
+                        task=task,
+                        shift=shift,
+                        strength=strength,
+                        image_size=image_size,
+                        max_episode_steps=max_episode_steps,
+                        threads=threads,
+                        seeds=[eval_seed(j, e, first_seed) for e in range(per_task)],
+                    )
+                )
+    bar = tqdm(total=len(jobs) * per_task, desc="episodes", unit="ep", disable=not progress)
+    out = []
+    if workers <= 1:
+        for job in jobs:
+            bar.set_postfix(policy=job["policy"], shift=job["shift"], task=job["task"])
+            res = evaluate_job(job)
+            out.append(res)
+            bar.update(len(res["episodes"]))
+    else:
+        import multiprocessing as mp
+
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for res in pool.imap_unordered(evaluate_job, jobs):
+                out.append(res)
+                bar.update(len(res["episodes"]))
+                bar.set_postfix(policy=res["policy"], shift=res["shift"], task=res["task"])
+    bar.close()
+    return out
+
+
+def _rate(episodes: list[dict]) -> float:
+    return 100.0 * float(np.mean([e["success"] for e in episodes])) if episodes else float("nan")
+
+
+def markdown_tables(results: list[dict]) -> str:
+    """Suite-average table (policy x shift, with episode counts) and a per-task table."""
+    by_cell: dict = defaultdict(list)
+    by_task: dict = defaultdict(list)
+    strengths: dict = {}
+    policies, shifts, tasks = [], [], []
+    for r in results:
+        for lst, v in ((policies, r["policy"]), (shifts, r["shift"]), (tasks, r["task"])):
+            if v not in lst:
+                lst.append(v)
+        by_cell[r["policy"], r["shift"]].extend(r["episodes"])
+        by_task[r["policy"], r["shift"], r["task"]].extend(r["episodes"])
+        strengths[r["shift"]] = r["strength"]
+    shifts.sort(key=lambda s: SHIFT_ORDER.index(s) if s in SHIFT_ORDER else 99)
+    suite = results[0]["suite"] if results else "?"
+    head = [f"{s} ({strengths[s]:g})" if s != "none" else s for s in shifts]
+    lines = [f"Success rate (%) on suite `{suite}`, shift (strength); episodes per cell in brackets.", ""]
+    lines.append("| policy | " + " | ".join(head) + " |")
+    lines.append("|---|" + "---|" * len(shifts))
+    for p in policies:
+        cells = []
+        for s in shifts:
+            eps = by_cell[p, s]
+            cells.append(f"{_rate(eps):.0f} [{len(eps)}]")
+        lines.append(f"| {p} | " + " | ".join(cells) + " |")
+    lines += ["", "Per task (%):", ""]
+    lines.append("| policy | task | " + " | ".join(shifts) + " |")
+    lines.append("|---|---|" + "---|" * len(shifts))
+    for p in policies:
+        for t in tasks:
+            cells = [f"{_rate(by_task[p, s, t]):.0f}" for s in shifts]
+            lines.append(f"| {p} | {t} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _parse_strengths(text: str | None) -> dict[str, float]:
+    if not text:
+        return {}
+    out = {}
+    for item in text.split(","):
+        key, _, value = item.partition("=")
+        out[key.strip()] = float(value)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policies", default="smolvla_mw4,act_mw4", help="comma-separated checkpoint names or dirs")
+    parser.add_argument("--suite", default="mw4")
+    parser.add_argument("--shifts", default=",".join(SHIFT_ORDER))
+    parser.add_argument("--episodes", type=int, default=60, help="per suite and shift (split over the tasks)")
+    parser.add_argument("--strength", default=None, help="e.g. pos=0.5,env=1.0 (default: the env's defaults)")
+    parser.add_argument("--first-seed", type=int, default=EVAL_SEED_BASE)
+    parser.add_argument("--max-episode-steps", type=int, default=200)
+    parser.add_argument("--workers", type=int, default=1, help="parallel processes")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads per process")
+    parser.add_argument("--json", default=None, help="write every episode's outcome here")
+    args = parser.parse_args(argv)
+
+    start = time.perf_counter()
+    results = evaluate(
+        args.policies.split(","),
+        suite=args.suite,
+        shifts=args.shifts.split(","),
+        episodes=args.episodes,
+        strengths=_parse_strengths(args.strength),
+        first_seed=args.first_seed,
+        max_episode_steps=args.max_episode_steps,
+        workers=args.workers,
+        threads=args.threads,
+    )
+    table = markdown_tables(results)
+    print(table)
+    print(f"\n({time.perf_counter() - start:.0f} s)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

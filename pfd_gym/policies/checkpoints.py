@@ -1,0 +1,155 @@
+"""The reference policies shipped with pfd-gym: export and offline loading.
+
+    from pfd_gym.policies import load_reference_policy
+    policy, preprocessor, postprocessor = load_reference_policy("smolvla_mw4")
+
+A checkpoint directory (``pfd_gym/assets/checkpoints/<name>/``) is a lerobot
+pretrained-model directory (``config.json``, ``model.safetensors``, the
+pre/post-processor JSON files with the dataset statistics in their
+``.safetensors`` state files) plus ``training.json`` (how it was made).
+It holds no absolute path: SmolVLA's ``vlm_model_name`` and its tokenizer name
+are stored as the repository-relative ``pfd_gym/assets/tiny_smolvlm`` and
+re-pointed at `TINY_VLM_DIR` on load, so the directory works from any checkout
+and with plain lerobot too when run from the repository root.
+
+Weights may be stored in float16 or bfloat16 to keep a checkpoint small (ACT's
+resnet18 is 45 MB in float32); they are cast back to float32 on load, so the
+policy computes in float32 with the rounded weights. The success rates in
+docs/policies.md are measured with the loaded (rounded) weights.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+from typing import Any
+
+from .factory import TINY_VLM_DIR
+
+#: Where the shipped checkpoints live.
+CHECKPOINTS_DIR = Path(__file__).resolve().parents[1] / "assets" / "checkpoints"
+#: What a checkpoint stores instead of the absolute path of the tiny SmolVLM.
+VLM_PLACEHOLDER = "pfd_gym/assets/tiny_smolvlm"
+TRAINING_RECORD = "training.json"
+_MODEL_FILE = "model.safetensors"
+_DTYPE_KEY = "pfd_gym_weights_dtype"
+
+
+def list_reference_policies() -> list[str]:
+    """Names of the checkpoints shipped under `CHECKPOINTS_DIR`."""
+    if not CHECKPOINTS_DIR.is_dir():
+        return []
+    return sorted(p.name for p in CHECKPOINTS_DIR.iterdir() if (p / "config.json").is_file())
+
+
+def reference_policy_dir(name: str | Path) -> Path:
+    """The directory of shipped checkpoint `name` (or `name` itself if it is a checkpoint directory)."""
+    path = Path(name)
+    if (path / "config.json").is_file():
+        return path
+    path = CHECKPOINTS_DIR / str(name)
+    if not (path / "config.json").is_file():
+        valid = ", ".join(list_reference_policies()) or "(none shipped)"
+        raise ValueError(f"unknown reference policy {name!r}; valid names: {valid}")
+    return path
+
+
+def training_record(name: str | Path) -> dict[str, Any]:
+    """The ``training.json`` of a checkpoint (command, timings, loss curve)."""
+    path = reference_policy_dir(name) / TRAINING_RECORD
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _rewrite_json(path: Path, fn) -> None:
+    data = json.loads(path.read_text())
+    fn(data)
+    path.write_text(json.dumps(data, indent=4))
+
+
+def _point_tokenizer(data: dict, name: str) -> None:
+    for step in data.get("steps", []):
+        cfg = step.get("config") or {}
+        if "tokenizer_name" in cfg:
+            cfg["tokenizer_name"] = name
+
+
+def export_checkpoint(
+    src: str | Path,
+    dst: str | Path,
+    *,
+    weights_dtype: str = "float32",
+    training: dict | None = None,
+    overwrite: bool = True,
+) -> Path:
+    """Copy lerobot pretrained-model directory `src` to `dst` in pfd-gym's layout.
+
+    `weights_dtype` ("float32", "float16" or "bfloat16") is the dtype the floating
+    point weights are stored in. `training` is written to ``training.json``
+    without machine-specific paths.
+    """
+    import torch
+    from safetensors.torch import load_file, save_file
+
+    src, dst = Path(src), Path(dst)
+    dtype = {"float32": torch.float32, "float16": torch.float16, "bfloat16": torch.bfloat16}[weights_dtype]
+    if dst.exists():
+        if not overwrite:
+            raise FileExistsError(dst)
+        shutil.rmtree(dst)
+    dst.mkdir(parents=True)
+    for f in sorted(src.iterdir()):
+        if f.name.startswith("policy_") or f.name == "config.json":
+            shutil.copy2(f, dst / f.name)
+
+    state = load_file(src / _MODEL_FILE)
+    state = {k: (v.to(dtype) if v.is_floating_point() else v).contiguous() for k, v in state.items()}
+    save_file(state, dst / _MODEL_FILE, metadata={"format": "pt", _DTYPE_KEY: weights_dtype})
+
+    config = json.loads((dst / "config.json").read_text())
+    if "vlm_model_name" in config:
+        config["vlm_model_name"] = VLM_PLACEHOLDER
+    (dst / "config.json").write_text(json.dumps(config, indent=4))
+    for f in dst.glob("policy_*processor.json"):
+        _rewrite_json(f, lambda d: _point_tokenizer(d, VLM_PLACEHOLDER))
+
+    record = dict(training or {})
+    record.pop("pretrained_dir", None)
+    record["weights_dtype"] = weights_dtype
+    record["parameters"] = int(sum(v.numel() for v in state.values()))
+    (dst / TRAINING_RECORD).write_text(json.dumps(record, indent=1))
+    for f in dst.iterdir():
+        f.chmod(0o644)
+    return dst
+
+
+def load_reference_policy(name: str | Path, device: str = "cpu") -> tuple[Any, Any, Any]:
+    """Load a shipped reference policy offline: ``(policy, preprocessor, postprocessor)``.
+
+    `name` is a checkpoint under `CHECKPOINTS_DIR` (see `list_reference_policies`)
+    or a checkpoint directory. The policy is in eval mode, float32, on `device`.
+    The preprocessor turns a lerobot observation batch (plus ``task``) into the
+    policy's input; the postprocessor un-normalises its actions.
+    """
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies.factory import get_policy_class, make_pre_post_processors
+
+    path = reference_policy_dir(name)
+    config = PreTrainedConfig.from_pretrained(path)
+    config.device = device
+    vlm = str(TINY_VLM_DIR)
+    if hasattr(config, "vlm_model_name"):
+        config.vlm_model_name = vlm
+    policy = get_policy_class(config.type).from_pretrained(path, config=config, strict=True)
+    policy.float()  # weights stored in float16 / bfloat16 come back as float32
+    policy.eval()
+    pre_overrides: dict[str, Any] = {"device_processor": {"device": device}}
+    if config.type == "smolvla":
+        pre_overrides["tokenizer_processor"] = {"tokenizer_name": vlm}
+    preprocessor, postprocessor = make_pre_post_processors(
+        config,
+        pretrained_path=str(path),
+        preprocessor_overrides=pre_overrides,
+        postprocessor_overrides={"device_processor": {"device": device}},
+    )
+    return policy, preprocessor, postprocessor

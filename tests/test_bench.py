@@ -1,0 +1,279 @@
+"""The benchmark's protocol on a miniature run: a tiny random-weight SmolVLA, one task, 20-step episodes.
+
+A random policy never succeeds, so these runs label episodes by seed parity
+(``label_rule="seed_parity"``): the protocol is exercised, the numbers mean
+nothing.
+"""
+
+import json
+import math
+import shutil
+
+import numpy as np
+import pytest
+import torch
+
+from pfd_gym.bench import QUICK, BenchConfig, run_benchmark
+from pfd_gym.bench.config import EVAL_SEED_BASE, ID_SEED_BASE, SEEDS_PER_TASK, STRENGTHS
+from pfd_gym.bench.jobs import load_shard
+from pfd_gym.bench.report import PAPER, main_table
+from pfd_gym.bench.runner import Bench
+from pfd_gym.calibration import conformal_threshold
+from pfd_gym.evaluation import max_scores, windowed
+from pfd_gym.metrics import auroc, balanced_accuracy, detection_time, summarize
+from pfd_gym.monitors import MONITORS, score_rollouts
+
+# alpha = 0.34 makes 2 calibration rollouts enough (k = ceil(3 * 0.66) = 2)
+MINI = QUICK.replace(  # as the CLI builds it from the quick preset and MINI_ARGS
+    name="mini",
+    policies=["tiny-random-smolvla"],
+    suites=["mw4"],
+    tasks=["drawer-open-v3"],
+    ref_per_task=2,
+    cal_per_task=2,
+    eval_per_task=2,
+    shard_size=4,
+    max_episode_steps=20,
+    alpha=0.34,
+    sigma="auto",
+    sigma_grid=[0.05, 0.5],
+    sigma_sweep_policies=["tiny-random-smolvla"],
+    k_ablation=[2, 5],
+    sigma_sensitivity=True,
+    label_rule="seed_parity",
+)
+MINI_ARGS = [
+    "--policies", "tiny-random-smolvla", "--tasks", "drawer-open-v3", "--ref-per-task", "2", "--cal-per-task", "2",
+    "--eval-per-task", "2", "--shard-size", "4", "--max-episode-steps", "20", "--alpha", "0.34", "--sigma", "auto", "--sigma-grid", "0.05,0.5",
+    "--sigma-sweep", "tiny-random-smolvla", "--k-ablation", "2,5", "--sigma-sensitivity", "--label-rule", "seed_parity",
+]
+KEY = "mw4/tiny-random-smolvla"
+
+
+def _numbers(results: dict, key: str = KEY) -> str:
+    """Every metric of a run (not its timing), as text so that NaN equals NaN."""
+    run = results["policies"][key]
+    return json.dumps({k: run[k] for k in ("methods", "k_ablation", "sigma", "sigma_selection", "sets", "curves")},
+                      sort_keys=True)
+
+
+@pytest.fixture(scope="module")
+def mini(tmp_path_factory):
+    root = tmp_path_factory.mktemp("bench")
+    config = MINI
+    results = run_benchmark(config, root, workers=1, progress=False)
+    return config, root, results
+
+
+def _bench(config, root) -> Bench:
+    """A Bench over an existing output directory, its sets rebuilt from the recorded files."""
+    bench = Bench(config, root, workers=1, progress=False)
+    bench.prepare()
+    bench.record()
+    for run in bench.runs:
+        bench.make_sets(run)
+    return bench
+
+
+def test_reference_and_calibration_sets_are_disjoint_successful_in_distribution(mini):
+    config, root, results = mini
+    sets = results["policies"][KEY]["sets"]
+    ref, cal = set(sets["reference"]["seeds"]), set(sets["calibration"]["seeds"])
+    assert len(ref) == 2 and len(cal) == 2 and not ref & cal
+    assert sets["reference"]["failures"] == 0 and sets["calibration"]["failures"] == 0
+    in_pool = range(ID_SEED_BASE, ID_SEED_BASE + SEEDS_PER_TASK)
+    assert all(s in in_pool for s in ref | cal)
+    # the first successes by seed go to the reference set, the next to the calibration set
+    assert sorted(ref) == [ID_SEED_BASE, ID_SEED_BASE + 2] and sorted(cal) == [ID_SEED_BASE + 4, ID_SEED_BASE + 6]
+    # the none set: the other in-distribution rollouts and the none evaluation seeds, never ref / cal
+    none = set(sets["none"]["seeds"])
+    assert not none & (ref | cal) and {EVAL_SEED_BASE, EVAL_SEED_BASE + 1} <= none
+    for shift in ("pos", "env", "obj"):
+        assert sets[shift]["seeds"] == [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]
+        assert sets[shift]["strength"] == STRENGTHS[shift]
+    bench = _bench(config, root)
+    run = bench.runs[0]
+    assert {m.shard.shift for m in run.sets["reference"] + run.sets["calibration"]} == {"none"}
+
+
+def test_every_rollout_is_recorded_once_and_every_monitor_scores_the_same_inputs(mini):
+    config, root, results = mini
+    bench = _bench(config, root)
+    run = bench.runs[0]
+    record_files = sorted((root / "rec").rglob("*.pt"))
+    assert len(record_files) == len(run.shards())  # one recording per shard, shared by every monitor
+    specs = {m: results["policies"][KEY]["methods"][m]["spec"] for m in MONITORS}
+    assert set(specs) == {"pfd", "sampling", "ace", "pca_kmeans", "rnd"}
+    cal_members = run.sets["calibration"]
+    traces = {m: bench.raw_scores(run, spec, "pos") for m, spec in specs.items()}
+    lengths = [m.inferences for m in run.sets["pos"]]
+    for method, raw in traces.items():
+        assert [len(u) for u in raw] == lengths, method
+        assert all(np.isfinite(u).all() for u in raw), method
+    # the stored PFD trace is score_rollouts on the recorded inputs
+    member = cal_members[0]
+    rollout = load_shard(root / member.shard.rel, [member.seed])
+    assert len(rollout) == 1 and len(rollout[0].inferences) == member.inferences
+    assert rollout[0].inferences[0].batch["observation.image"].dtype == torch.float32
+    from pfd_gym.bench.jobs import build_monitor
+    from pfd_gym.bench.policies import load_policy
+
+    pfd = build_monitor(load_policy("tiny-random-smolvla"), specs["pfd"])
+    again = score_rollouts(pfd, rollout)[0]
+    np.testing.assert_array_equal(again, bench.raw_scores(run, specs["pfd"], "calibration")[0])
+
+
+def test_metrics_are_pfd_gym_metrics_of_the_stored_scores(mini):
+    config, root, results = mini
+    bench = _bench(config, root)
+    run = bench.runs[0]
+    for method, entry in results["policies"][KEY]["methods"].items():
+        cal = windowed(bench.raw_scores(run, entry["spec"], "calibration"), config.window)
+        threshold = conformal_threshold(max_scores(cal), config.alpha)
+        for shift, got in entry["metrics"].items():
+            traces = windowed(bench.raw_scores(run, entry["spec"], shift), config.window)
+            failed = [not m.success for m in run.sets[shift]]
+            expected = summarize(traces, failed, threshold)
+            assert got["threshold"] == threshold
+            assert got["auroc"] == pytest.approx(auroc(max_scores(traces), failed), nan_ok=True)
+            assert got["balanced_accuracy"] == pytest.approx(
+                balanced_accuracy(max_scores(traces), failed, threshold)[0], nan_ok=True)
+            assert got["detection_time"] == pytest.approx(detection_time(traces, failed, threshold), nan_ok=True)
+            for k, v in expected.items():
+                assert got[k] == pytest.approx(v, nan_ok=True), (method, shift, k)
+    # averages: the mean over the shifted sets
+    pfd = results["policies"][KEY]["methods"]["pfd"]
+    aucs = [pfd["metrics"][s]["auroc"] for s in ("pos", "env", "obj")]
+    assert pfd["average"]["auroc"] == pytest.approx(np.nanmean(aucs), nan_ok=True)
+
+
+def test_sigma_is_chosen_on_in_distribution_data_and_k_ablation_scores_every_k(mini):
+    _, _, results = mini
+    run = results["policies"][KEY]
+    sel = run["sigma_selection"]
+    assert set(sel["sweep"]) == {"0.05", "0.5"} and run["sigma"] in (0.05, 0.5)
+    finite = {float(s): r["auroc"] for s, r in sel["sweep"].items() if not math.isnan(r["auroc"])}
+    assert finite[run["sigma"]] == max(finite.values())
+    assert run["methods"]["pfd"]["spec"]["sigma"] == run["sigma"]
+    assert set(run["k_ablation"]) == {"pfd", "sampling"}
+    assert set(run["k_ablation"]["pfd"]) == {"2", "5"}
+    assert run["k_ablation"]["pfd"]["5"]["pos"] == run["methods"]["pfd"]["metrics"]["pos"]["auroc"]
+    # the sensitivity on the shifted sets is reported, not used: the chosen sigma's row is the main PFD row
+    assert set(run["sigma_sensitivity"]) == {"0.05", "0.5"}
+    assert run["sigma_sensitivity"][repr(run["sigma"])]["pos"] == run["methods"]["pfd"]["metrics"]["pos"]["auroc"]
+
+
+def test_outputs_json_markdown_and_figures(mini):
+    _, root, results = mini
+    data = json.loads((root / "results.json").read_text())  # strict JSON: NaN became null
+    assert data["policies"][KEY]["sigma"] == results["policies"][KEY]["sigma"]
+    text = (root / "results.md").read_text()
+    assert "| PFD |" in text and "theirs" in text and "seed parity" in text
+    for name in ("bench_score_curves.png", "bench_k_ablation.png", "bench_sigma.png"):
+        assert (root / name).stat().st_size > 1000, name
+    assert len(results["policies"][KEY]["curves"]) == 3  # one failure per shift
+
+
+def test_resume_recomputes_only_what_is_missing_and_gives_the_same_numbers(mini, tmp_path):
+    config, root, results = mini
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    again = run_benchmark(config, copy, workers=1, progress=False)
+    assert again["_computed"] == {}  # nothing to do
+    shard = sorted((copy / "rec").rglob("*.pt"))[3]
+    old = load_shard(shard)
+    shard.unlink()
+    shard.with_suffix(".json").unlink()
+    score = sorted((copy / "scores").rglob("*.json"))[5]
+    score.unlink()
+    resumed = run_benchmark(config, copy, workers=1, progress=False)
+    computed = resumed["_computed"]
+    assert [str(copy / p) for p in computed["record"]] == [str(shard)]
+    assert [str(copy / p) for p in computed["score"]] == [str(score)]
+    assert _numbers(resumed) == _numbers(results)
+    new = load_shard(shard)  # a rerun of a shard records the very same inputs
+    for a, b in zip(old, new):
+        assert a.seed == b.seed and a.success == b.success and len(a.inferences) == len(b.inferences)
+        for x, y in zip(a.inferences, b.inferences):
+            assert torch.equal(x.noise, y.noise)
+            assert torch.equal(x.batch["observation.image"], y.batch["observation.image"])
+
+
+def test_cli_reuses_the_same_shards(mini, capsys):
+    from pfd_gym.bench import cli
+
+    config, root, results = mini
+    out = cli.run([*MINI_ARGS, "--out", str(root), "--quiet", "--no-figures", "--workers", "1"])
+    assert out["_computed"] == {}
+    assert "| PFD |" in capsys.readouterr().out
+    assert _numbers(out) == _numbers(results)
+
+
+def test_deterministic_policy_skips_sampling_and_ace(tmp_path):
+    config = MINI.replace(policies=["tiny-random-act"], shifts=["pos"], eval_per_task=2, sigma=0.05, k_ablation=[2],
+                          methods=["pfd", "sampling", "ace", "rnd"], monitor_options={"rnd": {"epochs": 5}},
+                          figures=False)
+    results = run_benchmark(config, tmp_path, workers=1, progress=False)
+    run = results["policies"]["mw4/tiny-random-act"]
+    assert set(run["methods"]) == {"pfd", "rnd"}
+    assert set(run["not_applicable"]) == {"sampling", "ace"}
+    assert set(run["k_ablation"]) == {"pfd"}
+    table = main_table(run, config.methods)
+    assert "| Sampling | n/a |" in table and "| ACE | n/a |" in table
+
+
+def test_too_few_calibration_rollouts_are_refused_naming_the_minimum():
+    with pytest.raises(ValueError, match="19"):
+        BenchConfig(cal_per_task=4).validate(num_tasks=4)
+    BenchConfig(cal_per_task=5).validate(num_tasks=4)
+
+
+def test_table_marks_best_and_second_and_the_parenthesis_rule():
+    def row(a, b, d, tpr=0.8, tnr=0.8):
+        return {"auroc": a, "balanced_accuracy": b, "detection_time": d, "tpr": tpr, "tnr": tnr}
+
+    run = {
+        "shifts": ["pos"],
+        "methods": {
+            "pfd": {"metrics": {"pos": row(0.9, 0.8, 40.0)}, "average": {"auroc": 0.9, "balanced_accuracy": 0.8,
+                                                                          "detection_time": 40.0}},
+            "sampling": {"metrics": {"pos": row(0.8, 0.7, 30.0, tpr=0.3)},
+                         "average": {"auroc": 0.8, "balanced_accuracy": 0.7, "detection_time": float("nan")}},
+            "rnd": {"metrics": {"pos": row(0.7, 0.75, 50.0)},
+                    "average": {"auroc": 0.7, "balanced_accuracy": 0.75, "detection_time": 50.0}},
+        },
+        "not_applicable": {"ace": "deterministic"},
+    }
+    lines = main_table(run, ["pfd", "sampling", "ace", "rnd"]).splitlines()
+    assert lines[2].startswith("| PFD | **0.900** | **0.800** | **40.00** |")
+    assert lines[3].startswith("| Sampling | <u>0.800</u> | 0.700 | (30.00) |")  # TPR < 0.4: parentheses, no mark
+    assert lines[4].startswith("| ACE | n/a |")
+    assert lines[5].startswith("| RND | 0.700 | <u>0.750</u> | <u>50.00</u> |")
+    assert PAPER["average"]["pfd"]["auroc"] == 0.866
+
+
+@pytest.mark.slow
+def test_worker_processes_do_not_change_the_numbers(mini, tmp_path):
+    config, _, results = mini
+    parallel = run_benchmark(config, tmp_path, workers=2, progress=False)
+    assert _numbers(parallel) == _numbers(results)
+
+
+@pytest.mark.slow
+def test_parts_on_several_machines_give_the_same_numbers(mini, tmp_path):
+    from pfd_gym.bench.runner import PartPending
+
+    config, _, results = mini
+    config = config.replace(figures=False)
+    pending = {0: True, 1: True}
+    for _ in range(20):  # the two "machines" take turns until neither has anything left
+        for i in (0, 1):
+            try:
+                out = run_benchmark(config, tmp_path, progress=False, part=(i, 2))
+                pending[i] = False
+            except PartPending:
+                pending[i] = True
+        if not any(pending.values()):
+            break
+    assert not any(pending.values())
+    assert _numbers(out) == _numbers(results)
