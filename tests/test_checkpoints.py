@@ -84,4 +84,4 @@ def test_checkpoints_load_offline_in_fresh_process(tmp_path):
         assert res["finite"]
         assert res["dtypes"] == ["torch.float32"]
         assert all(-1.5 < a < 1.5 for a in res["first"])
-    assert {out[n]["type"] for n in EXPECTED} == {"act", "smolvla"}
+    assert {out[n]["type"] for n in EXPECTED} == {n.split("_")[0] for n in EXPECTED}
