@@ -12,7 +12,9 @@ policy's own randomness (SmolVLA's flow-matching noise) is seeded with the
 same number through ``torch.manual_seed`` at every reset.
 
 Prints one table of suite averages (policy x shift) and one per-task table,
-and with ``--json`` writes every episode's outcome.
+and with ``--json`` writes every episode's outcome. The JSON file is rewritten
+after every (policy, shift, task) job; a rerun with the same arguments and the
+same ``--json`` skips the jobs it already holds, so an interrupted run resumes.
 """
 
 from __future__ import annotations
@@ -110,8 +112,15 @@ def evaluate(
     workers: int = 1,
     threads: int = 1,
     progress: bool = True,
+    done: list[dict] | None = None,
+    on_result=None,
 ) -> list[dict]:
-    """Run every (policy, shift, task) job; returns the job results (see `evaluate_job`)."""
+    """Run every (policy, shift, task) job; returns the job results (see `evaluate_job`).
+
+    `done` holds results of an earlier, interrupted run: jobs found there (same
+    policy, task, shift, strength, seeds, sizes) are not run again. `on_result`
+    is called with the results so far after every finished job.
+    """
     from tqdm import tqdm
 
     from pfd_gym.envs import DEFAULT_STRENGTH, suite_tasks
@@ -142,14 +151,19 @@ def evaluate(
                         seeds=[eval_seed(j, e, first_seed) for e in range(per_task)],
                     )
                 )
-    bar = tqdm(total=len(jobs) * per_task, desc="episodes", unit="ep", disable=not progress)
-    out = []
+    previous = {_job_key(r): r for r in done or []}
+    out = [previous[_job_key(j)] for j in jobs if _job_key(j) in previous]
+    jobs = [j for j in jobs if _job_key(j) not in previous]
+    bar = tqdm(total=(len(jobs) + len(out)) * per_task, initial=len(out) * per_task, desc="episodes",
+               unit="ep", disable=not progress)
     if workers <= 1:
         for job in jobs:
             bar.set_postfix(policy=job["policy"], shift=job["shift"], task=job["task"])
             res = evaluate_job(job)
             out.append(res)
             bar.update(len(res["episodes"]))
+            if on_result:
+                on_result(out)
     else:
         import multiprocessing as mp
 
@@ -158,8 +172,16 @@ def evaluate(
                 out.append(res)
                 bar.update(len(res["episodes"]))
                 bar.set_postfix(policy=res["policy"], shift=res["shift"], task=res["task"])
+                if on_result:
+                    on_result(out)
     bar.close()
     return out
+
+
+def _job_key(job: dict) -> tuple:
+    seeds = job["seeds"] if "seeds" in job else [e["seed"] for e in job["episodes"]]
+    return (job["policy"], job["task"], job["shift"], float(job["strength"]), int(job["image_size"]),
+            int(job["max_episode_steps"]), tuple(seeds))
 
 
 def _rate(episodes: list[dict]) -> float:
@@ -226,6 +248,17 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
 
     start = time.perf_counter()
+    done, on_result = [], None
+    if args.json:
+        path = Path(args.json)
+        if path.exists():
+            done = json.loads(path.read_text()).get("results", [])
+
+        def on_result(results):
+            tmp = path.with_suffix(path.suffix + ".tmp")
+            tmp.write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
+            tmp.replace(path)
+
     results = evaluate(
         args.policies.split(","),
         suite=args.suite,
@@ -236,12 +269,14 @@ def main(argv: list[str] | None = None) -> None:
         max_episode_steps=args.max_episode_steps,
         workers=args.workers,
         threads=args.threads,
+        done=done,
+        on_result=on_result,
     )
     table = markdown_tables(results)
     print(table)
     print(f"\n({time.perf_counter() - start:.0f} s)")
-    if args.json:
-        Path(args.json).write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
+    if on_result:
+        on_result(results)
 
 
 if __name__ == "__main__":

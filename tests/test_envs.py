@@ -178,6 +178,20 @@ def test_appearance_shift_changes_the_image_not_the_positions(task: str, shift: 
     assert changed.mean() > (0.03 if shift == "obj" else 0.3), changed.mean()
 
 
+def test_obj_above_one_is_two_toned() -> None:
+    from pfd_gym.envs.shifts import sample_obj_appearance
+
+    one = sample_obj_appearance(np.random.default_rng(0), 1.0, np.zeros(3))
+    two = sample_obj_appearance(np.random.default_rng(0), 2.0, np.zeros(3))
+    assert one.obj_second_rgb is None and two.obj_second_weight == 1.0
+    np.testing.assert_array_equal(one.obj_rgb, two.obj_rgb)  # the first colour is drawn first either way
+    assert np.linalg.norm(two.obj_second_rgb - two.obj_rgb) >= 0.5
+    obs1, info1 = first("button-press-topdown-v3", "obj", strength=1.0)
+    obs2, info2 = first("button-press-topdown-v3", "obj", strength=2.0)
+    np.testing.assert_array_equal(info1["state"], info2["state"])
+    assert (np.abs(obs1["pixels"].astype(int) - obs2["pixels"].astype(int)).max(axis=-1) > 30).mean() > 0.005
+
+
 @pytest.mark.parametrize("shift", ["pos", "env", "obj"])
 def test_strength_zero_is_no_shift(shift: str) -> None:
     none_obs, none_info = first("handle-press-v3", "none")

@@ -120,11 +120,15 @@ class SceneEditor:
             m.vis.headlight.diffuse[:] = self._saved["head_diffuse"] * look.light_scale
             m.vis.headlight.ambient[:] = self._saved["head_ambient"] * look.light_scale
         if look.obj_rgb is not None and look.obj_weight > 0:
-            for g in self.obj_geoms:
+            for i, g in enumerate(self.obj_geoms):
                 own = self._default_rgba(g)
                 # The geom colour is only used without a material (and its texture).
                 m.geom_matid[g] = -1
-                m.geom_rgba[g, :3] = (1 - look.obj_weight) * own[:3] + look.obj_weight * look.obj_rgb
+                rgb = (1 - look.obj_weight) * own[:3] + look.obj_weight * look.obj_rgb
+                if look.obj_second_rgb is not None and i % 2 == 1:
+                    w = look.obj_second_weight
+                    rgb = (1 - w) * rgb + w * look.obj_second_rgb
+                m.geom_rgba[g, :3] = rgb
                 m.geom_rgba[g, 3] = own[3]
 
     def _upload(self, renderer: FastRenderer | None) -> None:

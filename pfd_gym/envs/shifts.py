@@ -3,7 +3,8 @@
 Every shift is drawn per episode from the episode's seed, so a seeded evaluation
 set is reproducible and an episode under ``env`` or ``obj`` has the same object
 and goal positions as the ``none`` episode with the same seed (only the looks
-change). ``strength`` is a float >= 0; 0 means no shift, 1 is the default.
+change). ``strength`` is a float >= 0; 0 means no shift; the defaults are in
+`DEFAULT_STRENGTH` (1 for ``pos`` and ``env``, 2 for ``obj``).
 
 - ``none``: the training distribution. Object and goal positions uniform in
   Meta-World's own ranges, fixed hand start, default looks.
@@ -22,6 +23,9 @@ change). ``strength`` is a float >= 0; 0 means no shift, 1 is the default.
 - ``obj``: the manipulated object's visible parts lose their material and
   texture and take a new colour, blended from their own colour by
   ``min(strength, 1)`` (a random saturated colour at least 0.5 away in RGB).
+  Above 1 the object also becomes two-toned: every second visible part (in
+  model order) is blended further, by ``min(strength - 1, 1)``, towards a
+  second random colour at least 0.5 away from the first.
 """
 
 from __future__ import annotations
@@ -35,10 +39,13 @@ from .render import CameraPose
 
 SHIFTS: tuple[str, ...] = ("none", "pos", "env", "obj")
 
-#: Strength used when none is given. 1.0 for every shift: the scales below were
-#: chosen so that 1.0 is a clearly visible (or, for ``pos``, clearly
-#: out-of-range) change that still leaves the task solvable by the expert.
-DEFAULT_STRENGTH: dict[str, float] = {"none": 0.0, "pos": 1.0, "env": 1.0, "obj": 1.0}
+#: Strength used when none is given. The scales below make 1.0 a clearly
+#: visible (or, for ``pos``, clearly out-of-range) change that leaves the task
+#: solvable by the expert. ``obj`` defaults to 2.0 (a new colour and a second
+#: one on every other part): at 1.0 the reference SmolVLA still succeeded in
+#: 87% of 52 mw4 episodes, above the 85% that the benchmark needs
+#: (docs/policies.md has the tuning runs).
+DEFAULT_STRENGTH: dict[str, float] = {"none": 0.0, "pos": 1.0, "env": 1.0, "obj": 2.0}
 
 #: Metres outside the training range per unit of ``pos`` strength.
 POS_MARGIN = 0.10
@@ -154,6 +161,8 @@ class Appearance:
     camera: CameraPose | None = None
     obj_rgb: np.ndarray | None = None  # target colour of the manipulated object
     obj_weight: float = 0.0  # blend weight of obj_rgb against the object's own colour
+    obj_second_rgb: np.ndarray | None = None  # colour of every second object part (strength > 1)
+    obj_second_weight: float = 0.0  # its blend weight against obj_rgb
 
 
 def random_colour(rng: np.random.Generator, avoid: np.ndarray | None = None) -> np.ndarray:
@@ -204,7 +213,12 @@ def sample_obj_appearance(rng: np.random.Generator, strength: float, obj_rgb: np
     """Draw the ``obj`` shift of one episode: a new colour for the object."""
     if strength <= 0:
         return Appearance()
-    return Appearance(obj_rgb=random_colour(rng, avoid=obj_rgb), obj_weight=min(strength, 1.0))
+    first = random_colour(rng, avoid=obj_rgb)
+    look = Appearance(obj_rgb=first, obj_weight=min(strength, 1.0))
+    if strength > 1:
+        look.obj_second_rgb = random_colour(rng, avoid=first)
+        look.obj_second_weight = min(strength - 1.0, 1.0)
+    return look
 
 
 def checker_texture(height: int, width: int, colours: np.ndarray, squares: int) -> np.ndarray:
