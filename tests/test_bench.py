@@ -277,3 +277,31 @@ def test_parts_on_several_machines_give_the_same_numbers(mini, tmp_path):
             break
     assert not any(pending.values())
     assert _numbers(out) == _numbers(results)
+
+
+def test_sigma_sweep_labels_fall_back_to_a_per_task_deadline():
+    from pfd_gym.bench.runner import Job, Member, PolicyRun, Shard
+
+    def shard(task):
+        return Shard("p", "none", task, [], Job("record", {}, f"rec/{task}.pt"))
+
+    a, b = shard("a"), shard("b")
+    run = PolicyRun("p", "mw4", ["a", "b"], "smolvla", True, "f", 64)
+    # task a: successes after 4, 6, 10 inferences; task b: successes after 2, 3 and a failure after 40
+    lengths = {("a", 0): 4, ("a", 1): 6, ("a", 2): 10, ("b", 3): 2, ("b", 4): 3}
+    run.sets["none"] = [Member(a if t == "a" else b, seed, True, n) for (t, seed), n in lengths.items()]
+    run.sets["none"].append(Member(b, 5, False, 40))
+    bench = Bench(MINI, "/nonexistent", progress=False)
+    # one natural failure among successes: the env's labels, whole rollouts
+    failed, used, info = bench.sweep_labels(run)
+    assert info["rule"] == "env"
+    assert failed == [False] * 5 + [True] and used == [4, 6, 10, 2, 3, 40]
+    # no failure at all: failed = not succeeded by the task's median number of inferences
+    run.sets["none"][-1] = Member(b, 5, True, 40)  # task b: 2, 3, 40 (median 3)
+    failed, used, info = bench.sweep_labels(run)
+    assert info["rule"] == "deadline" and info["deadline_inferences"] == {"a": 6, "b": 3}
+    assert failed == [False, False, True, False, False, True]  # exactly at the median is in time
+    assert used == [4, 6, 6, 2, 3, 3]  # scored up to the deadline only
+    # every rollout of the same length: one class only, no sweep
+    run.sets["none"] = [Member(a, s, True, 5) for s in range(3)]
+    assert bench.sweep_labels(run) is None

@@ -166,11 +166,10 @@ def eval_seed(config: BenchConfig, task_index: int, episode: int) -> int:
     return config.eval_seed_base + SEEDS_PER_TASK * task_index + episode
 
 
-#: Shift strengths of the benchmark: ``pos`` at 0.5 (the reference SmolVLA
-#: succeeds in about half of the episodes; at the env's default 1.0 in about one
-#: in ten, which leaves too few successes to measure detection), ``env`` and
-#: ``obj`` at the env's defaults (1.0).  Chosen on success rates only.
-STRENGTHS = {"pos": 0.5, "env": 1.0, "obj": 1.0}
+#: Shift strengths of the benchmark: the env's defaults (pos 1.0, env 1.0,
+#: obj 2.0), at which both reference policies succeed in 19-83% of the
+#: episodes of every shift (docs/policies.md).
+STRENGTHS = {"pos": 1.0, "env": 1.0, "obj": 2.0}
 
 #: The README's command: one suite, the SmolVLA reference policy, small sets
 #: (reference 2 and calibration 5 per task: 20 calibration rollouts on mw4,

@@ -195,6 +195,17 @@ def sigma_table(run: dict) -> str | None:
     return _table(header, rows, [None, True, True, None])
 
 
+def sweep_rule(info: dict) -> str:
+    """What counts as a failure in the sigma sweep (see `Bench.sweep_labels`)."""
+    labels = info.get("labels") or {}
+    if labels.get("rule") != "deadline":
+        return "Failures: the in-distribution rollouts that did not succeed (the env's labels)."
+    per_task = ", ".join(f"{t} {d}" for t, d in labels["deadline_inferences"].items())
+    return ("The policy succeeded in every in-distribution rollout, so a time budget supplies the failures: a "
+            "rollout counts as failed when it has not succeeded by its task's median number of inferences "
+            f"over the set's successes ({per_task}), and is scored up to that deadline only.")
+
+
 def sensitivity_table(run: dict) -> str | None:
     sens = run.get("sigma_sensitivity")
     if not sens:
@@ -272,7 +283,7 @@ def markdown(results: dict, command: str | None = None) -> str:
             out += ["### AUROC against K (average over the shifts)", "", t, ""]
         t = sigma_table(run)
         if t:
-            out += ["### AUROC against sigma (in-distribution set)", "", t, ""]
+            out += ["### AUROC against sigma (in-distribution set)", "", sweep_rule(sel), "", t, ""]
         t = sensitivity_table(run)
         if t:
             out += ["### Sensitivity: PFD's AUROC on the shifted sets against sigma (reported, never used to "

@@ -28,7 +28,7 @@ import time
 import warnings
 from collections import defaultdict
 from collections.abc import Callable
-from concurrent.futures import FIRST_EXCEPTION, ProcessPoolExecutor, wait
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -125,7 +125,7 @@ class Executor:
         if not todo:
             return
         bar = tqdm(total=sum(j.units for j in todo), desc=desc, unit="rollout", disable=not self.progress,
-                   dynamic_ncols=True, leave=True)
+                   dynamic_ncols=True, leave=True, miniters=1, mininterval=0.5)
         try:
             if self.workers <= 1:
                 for job in todo:
@@ -137,11 +137,12 @@ class Executor:
                         initializer=init_worker,
                     )
                 futures = {self._pool.submit(run_job, job.spec(self.root)): job for job in todo}
-                pending = set(futures)
-                while pending:
-                    finished, pending = wait(pending, return_when=FIRST_EXCEPTION)
-                    for future in finished:
-                        self._finish(futures[future], future.result(), bar)
+                try:
+                    for future in as_completed(futures):
+                        self._finish(futures[future], future.result(), bar)  # re-raises a job's error
+                finally:
+                    for future in futures:
+                        future.cancel()  # after an error or Ctrl-C: drop what has not started
         finally:
             bar.close()
 
@@ -457,22 +458,67 @@ class Bench:
                                 "set": {"failures": sum(not m.success for m in run.sets.get("none", [])),
                                         "successes": sum(m.success for m in run.sets.get("none", []))}}
         preset = PRESETS[run.type].sigma if run.type in PRESETS else 0.1
+        labels = self.sweep_labels(run) if sweep else None
+        if sweep and labels is None:
+            sweep = False
+            info["skipped"] = (f"the in-distribution set has {info['set']['failures']} failures and "
+                               f"{info['set']['successes']} successes: no AUROC to sweep")
         if sweep:
+            failed, lengths, info["labels"] = labels
             grid = cfg.grid_for(run.type)
             info["grid"] = grid
             specs = [self.spec(run, "pfd", sigma=s) for s in grid]
             self.ensure_scores(run, specs, ["calibration", "none"], f"sigma sweep {run.name}")
+            from ..evaluation import calibrate_and_evaluate
+
             for sigma, spec in zip(grid, specs):
-                info["sweep"][repr(float(sigma))] = self.metrics(run, spec, ["none"])["none"]
+                cal = self.raw_scores(run, spec, "calibration")
+                raw = [r[:n] for r, n in zip(self.raw_scores(run, spec, "none"), lengths)]
+                info["sweep"][repr(float(sigma))] = calibrate_and_evaluate(
+                    cal, raw, failed, alpha=cfg.alpha, window=cfg.window)
         if setting != "auto":
             return float(setting), {**info, "chosen": float(setting), "rule": "fixed by the config"}
         aurocs = {float(s): v["auroc"] for s, v in info["sweep"].items() if not math.isnan(v["auroc"])}
         if not aurocs:
-            return float(preset), {**info, "chosen": float(preset),
-                                   "rule": "preset default (no in-distribution failures or successes to sweep on)"}
+            why = info.get("skipped") or "no finite AUROC in the sweep"
+            return float(preset), {**info, "chosen": float(preset), "rule": f"the {run.type} preset ({why})"}
         best = max(aurocs.values())
         chosen = min(s for s, a in aurocs.items() if a == best)  # ties: the smallest sigma
         return chosen, {**info, "chosen": chosen, "rule": "argmax AUROC on the in-distribution (none) set"}
+
+    def sweep_labels(self, run: PolicyRun) -> tuple[list[bool], list[int], dict] | None:
+        """Failure labels and score lengths of the in-distribution set for the sigma sweep.
+
+        With natural failures and successes there, the env's labels and whole
+        rollouts. A policy that never fails in distribution leaves nothing to
+        rank, so then a rollout counts as failed when it has not succeeded by
+        its task's median number of inferences over the set's successful
+        rollouts (a time budget, as a shorter ``max_episode_steps`` would
+        impose), and it is scored on the inferences before that deadline only:
+        what a run with that time limit would have seen. Only in-distribution
+        rollouts are used, never a shifted set. None when even that has one
+        class only.
+        """
+        members = run.sets["none"]
+        fails = sum(not m.success for m in members)
+        if fails and fails < len(members):
+            return ([not m.success for m in members], [m.inferences for m in members],
+                    {"rule": "env", "failures": fails, "successes": len(members) - fails})
+        deadline = {}
+        for task in run.tasks:
+            ok = [m.inferences for m in members if m.success and m.shard.task == task]
+            if ok:
+                deadline[task] = int(np.median(ok))
+        failed, lengths = [], []
+        for m in members:
+            d = deadline.get(m.shard.task, m.inferences)
+            failed.append(not m.success or m.inferences > d)
+            lengths.append(min(m.inferences, d))
+        n = sum(failed)
+        if not n or n == len(failed):
+            return None
+        return failed, lengths, {"rule": "deadline", "deadline_inferences": deadline, "failures": n,
+                                 "successes": len(failed) - n}
 
     def evaluate(self, run: PolicyRun) -> dict:
         cfg = self.config
@@ -482,8 +528,11 @@ class Bench:
         main = {m: self.spec(run, m, sigma=sigma) for m in methods}
         ablation_methods = [m for m in ("pfd", "sampling") if m in methods]
         ablation = {(m, k): self.spec(run, m, k=k, sigma=sigma) for m in ablation_methods for k in cfg.k_ablation}
-        all_specs = list(main.values()) + [s for key, s in ablation.items() if s not in main.values()]
-        self.ensure_scores(run, all_specs, ["calibration", *shifts], f"score {run.name}")
+        # the ablations are reported on the shifted sets only (the none set is the sigma sweep's)
+        shifted = [s for s in shifts if s != "none"] or shifts
+        self.ensure_scores(run, list(main.values()), ["calibration", *shifts], f"score {run.name}")
+        extra = [s for s in ablation.values() if s not in main.values()]
+        self.ensure_scores(run, extra, ["calibration", *shifted], f"K ablation {run.name}")
         result: dict[str, Any] = {
             "policy": run.name, "suite": run.suite, "tasks": run.tasks, "policy_type": run.type,
             "stochastic": run.stochastic, "fingerprint": run.fingerprint, "image_size": run.image_size,
@@ -491,16 +540,16 @@ class Bench:
             "methods": {m: {"spec": spec, "metrics": self.metrics(run, spec, shifts)} for m, spec in main.items()},
             "not_applicable": {m: "deterministic policy: every sample would be the same chunk"
                                for m in cfg.methods if not self.applicable(run, m)},
-            "k_ablation": {m: {str(k): {s: v["auroc"] for s, v in self.metrics(run, spec, shifts).items()}
+            "k_ablation": {m: {str(k): {s: v["auroc"] for s, v in self.metrics(run, spec, shifted).items()}
                                for (mm, k), spec in ablation.items() if mm == m} for m in ablation_methods},
             "sets": self.describe_sets(run),
         }
         if cfg.sigma_sensitivity:
             grid = cfg.grid_for(run.type)
             specs = [self.spec(run, "pfd", sigma=s) for s in grid]
-            self.ensure_scores(run, specs, ["calibration", *shifts], f"sigma sensitivity {run.name}")
+            self.ensure_scores(run, specs, ["calibration", *shifted], f"sigma sensitivity {run.name}")
             result["sigma_sensitivity"] = {
-                repr(float(s)): {sh: v["auroc"] for sh, v in self.metrics(run, spec, shifts).items()}
+                repr(float(s)): {sh: v["auroc"] for sh, v in self.metrics(run, spec, shifted).items()}
                 for s, spec in zip(grid, specs)
             }
         if "pfd" in main:  # the figure's data, kept in the results with or without the figure
