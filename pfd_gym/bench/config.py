@@ -173,8 +173,8 @@ STRENGTHS = {"pos": 1.0, "env": 1.0, "obj": 2.0}
 
 #: The README's command: one suite, the SmolVLA reference policy, small sets
 #: (reference 2 and calibration 5 per task: 20 calibration rollouts on mw4,
-#: the minimum of 19 for alpha = 0.05 plus one), 5 evaluation seeds per task and
-#: shift (20 per shift), sigma fixed at SmolVLA's preset, no sweep, no K
+#: the minimum of 19 for alpha = 0.05 plus one), 10 evaluation seeds per task
+#: and shift (40 per shift), sigma fixed at SmolVLA's preset, no sweep, no K
 #: ablation.
 QUICK = BenchConfig(
     name="quick",
@@ -183,7 +183,7 @@ QUICK = BenchConfig(
     strengths=dict(STRENGTHS),
     ref_per_task=2,
     cal_per_task=5,
-    eval_per_task=5,
+    eval_per_task=10,
     sigma=0.1,
     sigma_sweep_policies=[],
     k_ablation=[],

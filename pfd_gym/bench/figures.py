@@ -113,9 +113,10 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
         if sel.get("sweep"):
             sig = [float(s) for s in sel["sweep"]]
             auc = [r["auroc"] for r in sel["sweep"].values()]
-            n = sel.get("set", {})
+            labels = sel.get("labels") or {"rule": "env", **sel.get("set", {})}
+            why = "time-budget failures" if labels.get("rule") == "deadline" else "failures"
             ax.plot(sig, auc, marker="o", color=f"C{i}",
-                    label=f"{key}: in-distribution ({n.get('failures', '?')} failures)")
+                    label=f"{key}: in-distribution ({labels.get('failures', '?')} {why}; chooses sigma)")
         sens = run.get("sigma_sensitivity")
         if sens:
             ax.plot([float(s) for s in sens], [v["average"] for v in sens.values()], ls="--", marker=".",
@@ -124,7 +125,7 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
         ax.axvline(used, color=f"C{i}", lw=0.8, alpha=0.5)
     ax.set_xscale("log")
     ax.set_xlabel("sigma")
-    ax.set_ylabel("AUROC on in-distribution rollouts")
+    ax.set_ylabel("AUROC")
     ax.set_title("PFD AUROC against sigma (vertical line: the sigma used)", fontsize=8)
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
