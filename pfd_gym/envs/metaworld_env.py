@@ -61,8 +61,9 @@ class MetaWorldShiftEnv(gym.Env):
         task: Meta-World v3 task name, e.g. ``"drawer-open-v3"`` (see `TASKS`).
         shift: ``"none"`` (training distribution), ``"pos"``, ``"env"`` or ``"obj"``
             (see `pfd_gym.envs.shifts`).
-        strength: how strong the shift is; a float >= 0, 0 = no shift, default 1.0
-            (ignored for ``none``).
+        strength: how strong the shift is; a float >= 0, 0 = no shift; None takes
+            `DEFAULT_STRENGTH` (1.0 for ``pos`` and ``env``, 2.0 for ``obj``;
+            ignored for ``none``).
         image_size: side of the square ``pixels`` image, or ``(height, width)``.
         camera: a preset from `CAMERAS` (``"oblique"``, ``"front"``, ``"top"``) or a `CameraPose`.
         max_episode_steps: truncate after this many steps; ``None`` leaves it to a
