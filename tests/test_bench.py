@@ -279,6 +279,25 @@ def test_parts_on_several_machines_give_the_same_numbers(mini, tmp_path):
     assert _numbers(out) == _numbers(results)
 
 
+@pytest.mark.slow
+def test_ray_tasks_give_the_same_numbers(mini, tmp_path):
+    ray = pytest.importorskip("ray")
+    config, _, results = mini
+    try:
+        out = run_benchmark(config.replace(figures=False), tmp_path, workers=2, progress=False, backend="ray")
+    finally:
+        ray.shutdown()
+    assert _numbers(out) == _numbers(results)
+    assert out["_computed"]["record"] and out["_computed"]["score"]  # the work was done by Ray's tasks
+
+
+def test_unknown_backend_is_refused():
+    from pfd_gym.bench.runner import Executor
+
+    with pytest.raises(ValueError, match="processes, ray"):
+        Executor("/nonexistent", backend="dask")
+
+
 def test_sigma_sweep_labels_fall_back_to_a_per_task_deadline():
     from pfd_gym.bench.runner import Job, Member, PolicyRun, Shard
 

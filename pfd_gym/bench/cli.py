@@ -2,6 +2,7 @@
 
     pfd-bench                      # quick: suite mw4, SmolVLA, small sets (about 10 min on 2 cores)
     pfd-bench --full --workers 2   # docs/benchmark.md: both policies, sigma sweep, K ablation
+    pfd-bench --full --backend ray --ray-address auto --out /shared/bench   # the same on a Ray cluster
     pfd-bench --policies tiny-random-smolvla --tasks drawer-open-v3 --label-rule seed_parity \\
         --ref-per-task 2 --cal-per-task 19 --eval-per-task 2 --max-episode-steps 20   # protocol smoke test
 
@@ -95,6 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--part", type=_part, default=None,
                    help="i/n: run only part i of n of each stage's shards (n machines sharing --out); exits with "
                         "status 75 while other parts are pending: rerun until it exits 0")
+    p.add_argument("--backend", choices=("processes", "ray"), default="processes",
+                   help="where jobs run: worker processes on this machine, or Ray tasks (pip install 'pfd-gym[ray]'); "
+                        "the numbers are the same")
+    p.add_argument("--ray-address", default=None,
+                   help="Ray cluster to use with --backend ray (default: RAY_ADDRESS, else a local Ray with "
+                        "--workers CPUs); --out must then be on a filesystem every node sees")
     p.add_argument("--no-figures", action="store_true")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     return p
@@ -140,7 +147,7 @@ def run(argv: list[str] | None = None) -> dict:
     start = time.perf_counter()
     print(f"pfd-bench ({config.name}) -> {out}", file=sys.stderr)
     results = run_benchmark(config, out, workers=args.workers, progress=not args.quiet, command=command,
-                            part=args.part)
+                            part=args.part, backend=args.backend, ray_address=args.ray_address)
     print(summary_table(results))
     print(f"every number: {out / 'results.json'}; tables: {out / 'results.md'} "
           f"({time.perf_counter() - start:.0f} s)", file=sys.stderr)

@@ -12,16 +12,19 @@ from .store import write_json
 
 
 def run_benchmark(config: BenchConfig, out: str | Path, workers: int = 1, progress: bool = True,
-                  command: str | None = None, log=None, part: tuple[int, int] | None = None) -> dict:
+                  command: str | None = None, log=None, part: tuple[int, int] | None = None,
+                  backend: str = "processes", ray_address: str | None = None) -> dict:
     """Run (or resume) ``config`` in ``out``; returns the results (also in ``out/results.json``).
 
     ``part=(i, n)`` runs only part i of n of every stage's shards and raises
     `PartPending` until the other parts' files are there (n machines sharing
     ``out``); the run that finds every shard writes the results.
+    ``backend="ray"`` runs the jobs as Ray tasks (see `Executor`).
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    bench = Bench(config, out, workers=workers, progress=progress, log=log, part=part)
+    bench = Bench(config, out, workers=workers, progress=progress, log=log, part=part, backend=backend,
+                  ray_address=ray_address)
     results = bench.run()
     results["command"] = command
     figures = []

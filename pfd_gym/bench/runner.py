@@ -24,6 +24,7 @@ from __future__ import annotations
 import hashlib
 import math
 import multiprocessing
+import os
 import time
 import warnings
 from collections import defaultdict
@@ -70,6 +71,10 @@ def in_part(rel: str, part: tuple[int, int] | None) -> bool:
     return int(hashlib.sha1(rel.encode()).hexdigest(), 16) % n == i
 
 
+#: where jobs run: this process or spawned worker processes ("processes"), or Ray tasks ("ray")
+BACKENDS = ("processes", "ray")
+
+
 class Executor:
     """Runs jobs in this process (``workers=1``) or in spawned worker processes; skips finished ones.
 
@@ -77,13 +82,25 @@ class Executor:
     :class:`PartPending` while jobs of other parts are missing: n machines
     sharing the output directory each rerun ``--part i/n`` until it exits
     cleanly.
+
+    ``backend="ray"`` submits every job as a Ray task (one CPU each) instead:
+    to the cluster at ``ray_address`` (or ``RAY_ADDRESS``), else to a local Ray
+    with ``workers`` CPUs. A job writes its own file under ``root``, so on a
+    cluster ``root`` must be a directory every node sees (a shared
+    filesystem). The numbers do not depend on where a job ran.
     """
 
-    def __init__(self, root: Path, workers: int = 1, progress: bool = True, part: tuple[int, int] | None = None):
+    def __init__(self, root: Path, workers: int = 1, progress: bool = True, part: tuple[int, int] | None = None,
+                 backend: str = "processes", ray_address: str | None = None):
+        if backend not in BACKENDS:
+            raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
         self.root = Path(root)
         self.workers = int(workers)
         self.progress = progress
         self.part = part
+        self.backend = backend
+        self.ray_address = ray_address
+        self._ray_task = None
         self.computed: dict[str, list[str]] = defaultdict(list)
         self.seconds: dict[str, float] = defaultdict(float)
         self._pool: ProcessPoolExecutor | None = None
@@ -127,7 +144,9 @@ class Executor:
         bar = tqdm(total=sum(j.units for j in todo), desc=desc, unit="rollout", disable=not self.progress,
                    dynamic_ncols=True, leave=True, miniters=1, mininterval=0.5)
         try:
-            if self.workers <= 1:
+            if self.backend == "ray":
+                self._run_ray(todo, bar)
+            elif self.workers <= 1:
                 for job in todo:
                     self._finish(job, run_job(job.spec(self.root)), bar)
             else:
@@ -145,6 +164,31 @@ class Executor:
                         future.cancel()  # after an error or Ctrl-C: drop what has not started
         finally:
             bar.close()
+
+    def _run_ray(self, todo: list[Job], bar) -> None:
+        try:
+            import ray
+        except ImportError:
+            raise ImportError("backend 'ray' needs Ray: pip install 'pfd-gym[ray]' (or pip install ray)") from None
+        if self._ray_task is None:
+            if not ray.is_initialized():
+                address = self.ray_address or os.environ.get("RAY_ADDRESS")
+                local = {} if address else {"num_cpus": self.workers}
+                # Ray's workers import pfd_gym from their own Python: every node needs pfd-gym installed
+                ray.init(address=address, include_dashboard=False, log_to_driver=False,
+                         runtime_env={"env_vars": {"HF_HUB_OFFLINE": "1", "TOKENIZERS_PARALLELISM": "false"}},
+                         **local)
+            self._ray_task = ray.remote(num_cpus=1, max_retries=0)(run_job)
+        refs = {self._ray_task.remote(job.spec(self.root)): job for job in todo}
+        pending = list(refs)
+        try:
+            while pending:
+                ready, pending = ray.wait(pending, num_returns=1)
+                for ref in ready:
+                    self._finish(refs[ref], ray.get(ref), bar)  # re-raises a job's error
+        finally:
+            for ref in pending:
+                ray.cancel(ref)
 
     def _finish(self, job: Job, info: dict, bar) -> None:
         self.computed[job.kind].append(job.rel)
@@ -219,13 +263,14 @@ class Bench:
     """One benchmark run over the suites and policies of a config, in ``root``."""
 
     def __init__(self, config: BenchConfig, root: str | Path, workers: int = 1, progress: bool = True,
-                 log: Callable[[str], None] | None = None, part: tuple[int, int] | None = None):
+                 log: Callable[[str], None] | None = None, part: tuple[int, int] | None = None,
+                 backend: str = "processes", ray_address: str | None = None):
         self.config = config
         self.root = Path(root)
         self.workers = workers
         self.progress = progress
         self.log = log or (lambda msg: None)
-        self.executor = Executor(self.root, workers, progress, part)
+        self.executor = Executor(self.root, workers, progress, part, backend=backend, ray_address=ray_address)
         self.runs: list[PolicyRun] = []
         self.scores_cache: dict[str, dict[str, list[float]]] = {}
 
