@@ -152,8 +152,9 @@ def evaluate(
                     )
                 )
     previous = {_job_key(r): r for r in done or []}
-    out = [previous[_job_key(j)] for j in jobs if _job_key(j) in previous]
-    jobs = [j for j in jobs if _job_key(j) not in previous]
+    keys = [_job_key(j) for j in jobs]
+    out = [previous[k] for k in keys if k in previous]
+    jobs = [j for j, k in zip(jobs, keys) if k not in previous]
     bar = tqdm(total=(len(jobs) + len(out)) * per_task, initial=len(out) * per_task, desc="episodes",
                unit="ep", disable=not progress)
     if workers <= 1:
@@ -255,9 +256,9 @@ def main(argv: list[str] | None = None) -> None:
             done = json.loads(path.read_text()).get("results", [])
 
         def on_result(results):
-            tmp = path.with_suffix(path.suffix + ".tmp")
-            tmp.write_text(json.dumps({"args": vars(args), "results": results}, indent=1))
-            tmp.replace(path)
+            from pfd_gym.bench.store import write_json  # atomic: an interrupted write keeps the last file
+
+            write_json(path, {"args": vars(args), "results": results})
 
     results = evaluate(
         args.policies.split(","),

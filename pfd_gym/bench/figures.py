@@ -19,6 +19,15 @@ def _plt():
     return plt
 
 
+def _save(fig, path: Path) -> Path:
+    """Lay out, write and close a figure; returns its path."""
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    _plt().close(fig)
+    return path
+
+
 def _frames(root: Path, curve: dict) -> np.ndarray | None:
     from .jobs import load_shard
 
@@ -69,11 +78,7 @@ def score_curves(results: dict, root: Path, path: Path, frames_per_row: int = 4)
             alarm = c["first_alarm"] is not None and tt == c["first_alarm"]
             fa.set_title(f"t={tt}" + (" (alarm)" if alarm else ""), fontsize=7, color="C3" if alarm else "black")
             fa.axis("off")
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def k_ablation(results: dict, path: Path) -> Path | None:
@@ -95,10 +100,7 @@ def k_ablation(results: dict, path: Path) -> Path | None:
     ax.set_xticks(ks)
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def sigma_sweep(results: dict, path: Path) -> Path | None:
@@ -129,10 +131,7 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
     ax.set_title("PFD AUROC against sigma (vertical line: the sigma used)", fontsize=8)
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path)
-    plt.close(fig)
-    return path
+    return _save(fig, path)
 
 
 def make_all(results: dict, root: Path, out_dir: Path, prefix: str = "bench_") -> list[Path]:
