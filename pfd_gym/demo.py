@@ -44,7 +44,7 @@ def main(argv: list[str] | None = None) -> None:
         chunk, u = pfd.predict(pre(obs))
         rows.append((t, float(u[0]), window.push(float(u[0])), tuple(chunk.shape)))
     print(f"\nPFD on a tiny SmolVLA (random weights): K={args.num_variants}, sigma={args.sigma}, "
-          f"{len(pfd.targets)} target layers, window {args.window}\n")
+          f"{len(pfd.target_names)} target layers, window {args.window}\n")
     print("| t | u_t | U_t | executed chunk |\n|---|---|---|---|")
     for t, u, big_u, shape in rows:
         print(f"| {t} | {u:.3e} | {big_u:.3e} | {shape} |")

@@ -2,6 +2,8 @@ import pytest
 import torch
 
 from pfd_gym import PFD
+from pfd_gym.memory import allocated_bytes, cpu_allocator_available
+from pfd_gym.perturb import resolve_targets
 from pfd_gym.scoring import chunk_variance
 
 from conftest import assert_same_weights, hook_count, snapshot
@@ -74,7 +76,7 @@ def test_factors_stay_fixed_within_an_episode_and_change_at_reset(smolvla):
     assert torch.equal(first, pfd.predict(dict(batch), noise=noise)[1])
     pfd.reset()
     assert not torch.allclose(first, pfd.predict(dict(batch), noise=noise)[1])
-    assert pfd.episode_ == 1
+    assert pfd.episode == 1
 
 
 @pytest.mark.parametrize("fixture", ["smolvla", "act"])
@@ -94,7 +96,7 @@ def test_act_is_monitored_deterministically(act):
     policy, batch = act
     expected = policy.predict_action_chunk(dict(batch))
     pfd = PFD(policy, sigma=0.05)
-    assert not pfd.adapter.stochastic and pfd.batch_dim == 1
+    assert not pfd.adapter.stochastic and set(pfd.batch_dims.values()) == {1}
     chunk, u = pfd.predict(dict(batch))
     assert torch.equal(chunk, expected) and (u > 0).all()
     assert torch.equal(u, pfd.predict(dict(batch))[1])
@@ -123,16 +125,30 @@ def test_weights_and_hooks_untouched_after_success_and_after_an_exception(smolvl
     assert hook_count(policy) == hooks and "embed_prefix" not in vars(policy.model)
 
 
-def test_memory_is_the_factors_only(smolvla):
-    policy, _ = smolvla
-    pfd = PFD(policy, sigma=0.5, rank=64, num_variants=5)
-    pfd.reset()
+@pytest.mark.skipif(not cpu_allocator_available(), reason="needs glibc's mallinfo2")
+@pytest.mark.parametrize("entries", [1, 3])
+def test_memory_held_is_one_copy_of_the_factors(smolvla, entries):
+    """Measured with the allocator: what a monitor holds after reset and predict is its factors, once."""
+    policy, batch = smolvla
+    batch = {k: v[:1] if isinstance(v, torch.Tensor) else v[:1] for k, v in batch.items()}
     expected = 0
-    for name in pfd.targets:
+    for name in resolve_targets(policy):
         d_out, d_in = policy.get_submodule(name).weight.shape
         r = min(64, d_out, d_in)
-        expected += 4 * r * (d_out + d_in) * 4  # K-1 variants, float32
+        expected += 4 * entries * r * (d_out + d_in) * 4  # K-1 = 4 variants, float32
+    many = {k: (v.repeat(entries, *[1] * (v.ndim - 1)) if isinstance(v, torch.Tensor) else v * entries)
+            for k, v in batch.items()}
+    warm = PFD(policy, sigma=0.5)
+    warm.reset(num_entries=entries)
+    warm.predict(dict(many), noise=_noise(policy, entries))  # first-call allocations at this batch size
+    del warm
+    before = allocated_bytes()
+    pfd = PFD(policy, sigma=0.5, rank=64, num_variants=5)
+    pfd.reset(num_entries=entries)
+    pfd.predict(dict(many), noise=_noise(policy, entries))
+    held = allocated_bytes() - before
     assert pfd.extra_bytes == expected
+    assert abs(held - expected) < 0.1 * expected, (held, expected)
 
 
 def test_bad_arguments_get_clear_errors(smolvla):
@@ -151,7 +167,7 @@ def test_per_entry_episodes_match_single_stream_episodes(smolvla):
     noise = _noise(policy)
     pfd = PFD(policy, sigma=0.5, seed=2)
     pfd.reset(seed=10, num_entries=2)  # entries get episodes 10 and 11
-    assert pfd.episodes_ == [10, 11]
+    assert pfd.episodes == [10, 11]
     u = pfd.predict(dict(batch), noise=noise)[1]
     for i in range(2):
         single = PFD(policy, sigma=0.5, seed=2)
@@ -160,9 +176,66 @@ def test_per_entry_episodes_match_single_stream_episodes(smolvla):
         torch.testing.assert_close(single.predict(one, noise=noise[i : i + 1])[1], u[i : i + 1])
     # resetting one entry leaves the other's factors alone
     pfd.reset(entries=[1])
-    assert pfd.episodes_[0] == 10 and pfd.episodes_[1] == 12
+    assert pfd.episodes[0] == 10 and pfd.episodes[1] == 12
     u2 = pfd.predict(dict(batch), noise=noise)[1]
     assert u2[0] == u[0] and u2[1] != u[1]
     with pytest.raises(ValueError, match="reset\\(num_entries=2\\)"):
         pfd.reset(num_entries=3)
         pfd.predict(dict(batch), noise=noise)
+
+
+def _explicitly_perturbed_chunks(policy, pfd, batch, noise):
+    """Variant k's chunk from a copy of the policy whose target weights are W0 + dW_k, formed explicitly.
+
+    The factors are drawn here by the documented protocol (one CPU generator per (seed, episode); per
+    target in module order: A_raw (K-1, d_out, r), then B_raw (K-1, d_in, r), entries N(0, 1)) and
+    dW_k = sigma / sqrt(d_in) * A_raw[k-1] @ B_raw[k-1].T, independently of the monitor's factor tensors.
+    """
+    import copy
+    import math
+
+    from pfd_gym.perturb import episode_generator
+
+    generator = episode_generator(pfd.seed, pfd.episode)
+    deltas = {}
+    for name in pfd.target_names:
+        d_out, d_in = policy.get_submodule(name).weight.shape
+        r = min(pfd.rank, d_out, d_in)
+        A = torch.randn(pfd.num_variants - 1, d_out, r, generator=generator)
+        B = torch.randn(pfd.num_variants - 1, d_in, r, generator=generator)
+        deltas[name] = [pfd.sigma / math.sqrt(d_in) * A[k] @ B[k].T for k in range(pfd.num_variants - 1)]
+    chunks = [policy.predict_action_chunk(dict(batch), **({"noise": noise} if noise is not None else {}))]
+    for k in range(pfd.num_variants - 1):
+        variant = copy.deepcopy(policy)
+        with torch.no_grad():
+            for name, d in deltas.items():
+                variant.get_submodule(name).weight += d[k]
+        chunks.append(variant.predict_action_chunk(dict(batch), **({"noise": noise} if noise is not None else {})))
+    return torch.stack(chunks)
+
+
+@pytest.mark.parametrize("num_variants", [3, 5])
+@pytest.mark.parametrize("fixture", ["smolvla", "act"])
+@pytest.mark.parametrize("targets", ["auto", "explicit"])
+def test_hooked_variants_equal_explicit_weight_perturbations(fixture, targets, num_variants, request):
+    """W0 + sigma / sqrt(d_in) * A_k @ B_k.T formed explicitly gives the hooked variant's chunk, for every
+    preset, whether the targets come from the preset or are the same names given as a list."""
+    policy, batch = request.getfixturevalue(fixture)
+    noise = _noise(policy) if fixture == "smolvla" else None
+    spec = "auto" if targets == "auto" else list(resolve_targets(policy))
+    sigma = 0.5 if fixture == "smolvla" else 0.3
+    for mode in ("batched", "sequential"):
+        pfd = PFD(policy, sigma=sigma, num_variants=num_variants, targets=spec, seed=7, mode=mode)
+        pfd.reset(seed=3)
+        hooked = pfd.variant_chunks(dict(pfd.adapter.prepare(batch)), noise)
+        explicit = _explicitly_perturbed_chunks(policy, pfd, batch, noise)
+        assert (hooked[1:] - hooked[0]).abs().max() > 1e-3  # the perturbation does something
+        torch.testing.assert_close(hooked, explicit, rtol=1e-4, atol=1e-5)
+
+
+def test_a_batch_axis_that_does_not_hold_the_variants_is_refused(act):
+    """ACT's encoder is sequence-first: forcing batch axis 0 must raise, not perturb the wrong rows."""
+    policy, batch = act
+    pfd = PFD(policy, sigma=0.3, num_variants=3, targets=list(resolve_targets(policy)), batch_dim=0)
+    with pytest.raises(RuntimeError, match="pass batch_dim=1"):
+        pfd.predict(dict(batch))

@@ -68,9 +68,9 @@ def test_pi_presets_resolve_on_the_real_module_tree(kind):
     pfd = PFD(policy, num_variants=5, rank=64)
     prefix = "model.paligemma_with_expert.paligemma.model.language_model.layers"
     num_layers = len(policy.model.paligemma_with_expert.paligemma.model.language_model.layers)
-    assert pfd.targets == [f"{prefix}.{i}.mlp.down_proj" for i in range(1, num_layers)]
+    assert pfd.target_names == [f"{prefix}.{i}.mlp.down_proj" for i in range(1, num_layers)]
     assert pfd.sigma == 0.6 and pfd.adapter.stochastic
     pfd.reset()
-    first = pfd.factors_[pfd.targets[0]]
-    d_out, d_in = policy.get_submodule(pfd.targets[0]).weight.shape
+    first = pfd.factors[pfd.target_names[0]]
+    d_out, d_in = policy.get_submodule(pfd.target_names[0]).weight.shape
     assert first.A.shape == (4, 1, d_out, 64) and first.B.shape == (4, 1, d_in, 64)

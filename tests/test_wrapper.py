@@ -147,12 +147,12 @@ def test_reset_starts_a_new_episode_with_new_factors(tiny):
     monitor = PFD(policy, sigma=0.5)
     env = PFDMonitorWrapper(BlinkEnv(length=5), policy, monitor, threshold=1.0)
     run_episode(env, policy, pre, seed=3)
-    assert monitor.episode_ == 3
-    first = monitor.factors_[monitor.targets[0]].A.clone()
+    assert monitor.episode == 3
+    first = monitor.factors[monitor.target_names[0]].A.clone()
     env.reset()
-    assert monitor.episode_ == 4 and not torch.equal(first, monitor.factors_[monitor.targets[0]].A)
+    assert monitor.episode == 4 and not torch.equal(first, monitor.factors[monitor.target_names[0]].A)
     _, info = env.reset(seed=3)
-    assert torch.equal(first, monitor.factors_[monitor.targets[0]].A) and info["pfd_inference"] == 0
+    assert torch.equal(first, monitor.factors[monitor.target_names[0]].A) and info["pfd_inference"] == 0
     env.close()
 
 
@@ -208,8 +208,8 @@ def test_vector_env_keeps_windows_apart_and_resets_the_right_one(tiny, mode):
     assert end["truncated"].tolist() == [True, False]
     assert end["_pfd_episode"].tolist() == [True, False] and end["pfd_episode"][1] is None
     assert len(end["pfd_episode"][0]["score_trace"]) == 2  # inferences at steps 1 and 11
-    assert monitor.episodes_[1] == 1  # entry 1 keeps its first episode (seed 0 + 1)
-    assert monitor.episodes_[0] not in (0, 1)  # entry 0 got a new one
+    assert monitor.episodes[1] == 1  # entry 1 keeps its first episode (seed 0 + 1)
+    assert monitor.episodes[0] not in (0, 1)  # entry 0 got a new one
     # sub-env 1's counter never restarts; sub-env 0's restarts in its new episode
     counts = np.array([info["pfd_inference"] for info in records[1:]])
     assert (np.diff(counts[:, 1]) >= 0).all() and counts[-1, 1] == 2

@@ -208,19 +208,9 @@ def build_monitor(loaded, spec: dict):
     return MONITORS[method](loaded.policy, **kwargs)
 
 
-LEARNED_SKIP = {"episodes_"}
-
-
-def learned_state(monitor) -> dict[str, Any]:
-    """The attributes a monitor learned in ``fit`` (scikit-learn style: ending with ``_``)."""
-    return {k: v for k, v in vars(monitor).items() if k.endswith("_") and not k.startswith("_") and k not in LEARNED_SKIP}
-
-
 def load_fitted(loaded, spec: dict, path: str | Path):
-    monitor = build_monitor(loaded, spec)
-    for key, value in read_pickle(path).items():
-        setattr(monitor, key, value)
-    return monitor
+    """The monitor of ``spec`` with the state a ``fit`` job stored (refused if fitted on other weights)."""
+    return build_monitor(loaded, spec).load_fitted_state(read_pickle(path))
 
 
 def _resolve(params: dict, rel: str) -> Path:
@@ -240,7 +230,7 @@ def fit(params: dict, out: Path) -> dict:
     monitor = build_monitor(loaded, params["spec"])
     reference = reference_set(params)
     monitor.fit(reference)
-    write_pickle(out, learned_state(monitor))
+    write_pickle(out, monitor.fitted_state())
     return {"rollouts": len(reference)}
 
 

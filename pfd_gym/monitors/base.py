@@ -2,14 +2,43 @@
 
 from __future__ import annotations
 
+import hashlib
 from abc import ABC, abstractmethod
 from typing import Any
 
 import torch
+from sklearn.base import BaseEstimator
+from sklearn.exceptions import NotFittedError
+from sklearn.utils.validation import check_is_fitted
 from torch import nn
 
 from ..perturb.adapters import adapter_for, batch_size
 from ..perturb.targets import policy_type
+
+
+_FINGERPRINTS: dict[int, tuple[tuple, str]] = {}
+
+
+def weights_fingerprint(module: nn.Module) -> str:
+    """A short hash of every tensor of ``module``'s state dict: names, dtypes, shapes and bytes.
+
+    Two checkpoints differ in it unless their weights are bitwise equal.  It
+    is cached per module until a tensor is replaced or written in place
+    (torch's version counters); tensors on the meta device hash their shapes.
+    """
+    state = module.state_dict(keep_vars=True)
+    key = tuple((name, t.data_ptr(), t._version) for name, t in state.items())
+    cached = _FINGERPRINTS.get(id(module))
+    if cached is not None and cached[0] == key:
+        return cached[1]
+    digest = hashlib.blake2b(digest_size=12)
+    for name, t in state.items():
+        digest.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        if t.device.type != "meta":
+            digest.update(t.detach().reshape(-1).contiguous().view(torch.uint8).cpu().numpy().tobytes())
+    value = digest.hexdigest()
+    _FINGERPRINTS[id(module)] = (key, value)
+    return value
 
 
 def describe_policy(policy: nn.Module) -> dict[str, Any]:
@@ -20,17 +49,20 @@ def describe_policy(policy: nn.Module) -> dict[str, Any]:
         "class": type(policy).__name__,
         "num_parameters": int(sum(p.numel() for p in policy.parameters())),
         "pretrained_path": str(getattr(config, "pretrained_path", None) or "") or None,
+        "weights": weights_fingerprint(policy),
     }
 
 
-class Monitor(ABC):
+class Monitor(BaseEstimator, ABC):
     """A runtime failure monitor of one policy.
 
     ``reset()`` at the start of an episode; ``predict(batch)`` returns the
     executed chunk (B, H, d) -- what the unmonitored policy would have
     returned -- and the raw score u_t (B,); ``fit(reference)`` for monitors
-    that learn from successful reference rollouts.  Learned state lives in
-    attributes ending with ``_``, as in scikit-learn.
+    that learn from successful reference rollouts.  As in scikit-learn, the
+    parameters are the ``__init__`` arguments, stored under their own names
+    (``get_params()``), and what ``fit`` learns lives in attributes ending
+    with ``_`` that do not exist before it; per-episode state is private.
     """
 
     name: str = "monitor"
@@ -41,8 +73,22 @@ class Monitor(ABC):
     def __init__(self, policy: nn.Module):
         self.policy = policy
         self.adapter = adapter_for(policy)
-        self.episodes_: list[int] | None = None
+        self._episodes: list[int] | None = None
         self._next_episode = 0
+
+    def __sklearn_is_fitted__(self) -> bool:
+        # A monitor without a reference set needs no fit.
+        return not self.requires_reference or any(
+            k.endswith("_") and not k.startswith("_") for k in vars(self)
+        )
+
+    def check_is_fitted(self) -> None:
+        """Raise scikit-learn's ``NotFittedError`` (a ``ValueError``) before ``fit(reference)``."""
+        check_is_fitted(
+            self,
+            msg=f"{type(self).__name__} is not fitted: call fit(reference) with successful in-distribution "
+            f"reference rollouts first (pfd_gym.monitors.ReferenceSet)",
+        )
 
     # ---- episodes: one per batch entry (sub-env), each seeded by its number
     def reset(self, seed=None, *, entries=None, num_entries: int | None = None) -> None:
@@ -60,12 +106,12 @@ class Monitor(ABC):
                 raise ValueError(f"num_entries must be >= 1, got {num_entries}")
             if entries is not None:
                 raise ValueError("pass num_entries without entries to resize the set of entries")
-            self.episodes_ = None
-        if self.episodes_ is None:
-            self.episodes_ = [-1] * (num_entries or 1)
-            self._resize_entries(len(self.episodes_))
+            self._episodes = None
+        if self._episodes is None:
+            self._episodes = [-1] * (num_entries or 1)
+            self._resize_entries(len(self._episodes))
             entries = None
-        indices = list(range(len(self.episodes_))) if entries is None else [int(i) for i in entries]
+        indices = list(range(len(self._episodes))) if entries is None else [int(i) for i in entries]
         if seed is None or isinstance(seed, int):
             seeds = [None if seed is None else seed + j for j in range(len(indices))]
         else:
@@ -73,17 +119,22 @@ class Monitor(ABC):
             if len(seeds) != len(indices):
                 raise ValueError(f"{len(seeds)} seeds for {len(indices)} entries")
         for i, s in zip(indices, seeds):
-            if not 0 <= i < len(self.episodes_):
-                raise IndexError(f"entry {i} out of range for {len(self.episodes_)} entries")
+            if not 0 <= i < len(self._episodes):
+                raise IndexError(f"entry {i} out of range for {len(self._episodes)} entries")
             episode = self._next_episode if s is None else int(s)
             self._next_episode = max(self._next_episode, episode) + 1
-            self.episodes_[i] = episode
+            self._episodes[i] = episode
             self._start_entry(i, episode)
 
     @property
-    def episode_(self) -> int | None:
+    def episodes(self) -> list[int] | None:
+        """The episode number of every entry (``None`` before the first reset)."""
+        return None if self._episodes is None else list(self._episodes)
+
+    @property
+    def episode(self) -> int | None:
         """The episode number of entry 0 (``None`` before the first reset)."""
-        return self.episodes_[0] if self.episodes_ else None
+        return self._episodes[0] if self._episodes else None
 
     def _resize_entries(self, num_entries: int) -> None:
         """Drop per-entry state before ``num_entries`` entries start afresh."""
@@ -93,10 +144,10 @@ class Monitor(ABC):
 
     def _check_entries(self, batch: dict) -> int:
         """Start episode 0 if needed; return the batch size after checking it fits the entries."""
-        if self.episodes_ is None:
+        if self._episodes is None:
             self.reset()
         B = batch_size(batch)
-        E = len(self.episodes_)
+        E = len(self._episodes)
         if E not in (1, B):
             raise ValueError(
                 f"the monitor holds episodes for {E} entries but the batch has {B}; "
@@ -117,18 +168,64 @@ class Monitor(ABC):
     def fit(self, reference) -> "Monitor":
         return self
 
-    def _params(self) -> dict[str, Any]:
-        return {}
+    def _fitted_on_policy(self) -> None:
+        """Called at the end of ``fit``: remember which weights the learned state belongs to."""
+        self.policy_weights_ = weights_fingerprint(self.policy)
+
+    def fitted_state(self) -> dict[str, Any]:
+        """What ``fit`` learned (the attributes ending with ``_``), to store and load elsewhere."""
+        self.check_is_fitted()
+        return {k: v for k, v in vars(self).items() if k.endswith("_") and not k.startswith("_")}
+
+    def load_fitted_state(self, state: dict[str, Any]) -> "Monitor":
+        """Set what another ``fit`` of the same monitor learned; refused for other weights."""
+        fitted_on = state.get("policy_weights_")
+        current = weights_fingerprint(self.policy)
+        if fitted_on != current:
+            raise ValueError(
+                f"this {type(self).__name__} state was fitted on a policy with other weights (fingerprint "
+                f"{fitted_on}, this policy {current}); fit it again on this checkpoint's reference rollouts"
+            )
+        for key, value in state.items():
+            if not key.endswith("_") or key.startswith("_"):
+                raise ValueError(f"{key!r} is not fitted state (fitted attributes end with '_')")
+            setattr(self, key, value)
+        return self
 
     def settings(self) -> dict[str, Any]:
-        """JSON-serialisable settings, as stored in a calibration record."""
+        """JSON-serialisable settings, as stored in a calibration record.
+
+        The parameters (``get_params()`` less the policy), the policy's type
+        and a fingerprint of its weights: a threshold belongs to one
+        checkpoint.
+        """
+        params = {k: _jsonable(v) for k, v in self.get_params(deep=False).items() if k != "policy"}
         return {
             "name": self.name,
             "policy_type": policy_type(self.policy),
-            **self._params(),
+            "weights": weights_fingerprint(self.policy),
+            **params,
             "calibration_exempt": list(self.calibration_exempt),
         }
 
-    def __repr__(self) -> str:
-        params = ", ".join(f"{k}={v!r}" for k, v in self._params().items() if k != "targets")
-        return f"{type(self).__name__}({params})"
+    def __repr__(self, N_CHAR_MAX: int = 700) -> str:
+        params = ", ".join(f"{k}={v!r}" for k, v in self.get_params(deep=False).items() if k != "policy")
+        return f"{type(self).__name__}({type(self.policy).__name__}, {params})"
+
+
+def _jsonable(value):
+    if isinstance(value, tuple | list):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _jsonable(v) for k, v in value.items()}
+    describe = getattr(value, "describe", None)
+    if callable(describe):
+        return describe()
+    if callable(value):
+        return getattr(value, "__qualname__", type(value).__name__)
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    return value
+
+
+__all__ = ["Monitor", "NotFittedError", "describe_policy", "weights_fingerprint"]

@@ -90,12 +90,6 @@ class PCAKMeans(EmbeddingMonitor):
         self.n_components = int(n_components)
         self.n_clusters = int(n_clusters)
         self.seed = int(seed)
-        self.pca_: PCA | None = None
-        self.kmeans_: KMeans | None = None
-
-    def _params(self):
-        return {"n_components": self.n_components, "n_clusters": self.n_clusters, "seed": self.seed,
-                "embedding_module": self.embedding_module}
 
     def fit(self, reference) -> "PCAKMeans":
         return self.fit_embeddings(self.reference_embeddings(reference))
@@ -105,11 +99,11 @@ class PCAKMeans(EmbeddingMonitor):
             raise ValueError(f"{len(e)} reference embeddings are fewer than n_clusters={self.n_clusters}")
         self.pca_ = PCA(n_components=min(self.n_components, *e.shape), random_state=self.seed).fit(e)
         self.kmeans_ = KMeans(n_clusters=self.n_clusters, n_init=10, random_state=self.seed).fit(self.pca_.transform(e))
+        self._fitted_on_policy()
         return self
 
     def score_embeddings(self, e: np.ndarray) -> np.ndarray:
-        if self.kmeans_ is None:
-            raise RuntimeError("PCAKMeans is not fitted: call fit(reference) first")
+        self.check_is_fitted()
         return self.kmeans_.transform(self.pca_.transform(e)).min(axis=1)
 
 
@@ -141,13 +135,6 @@ class RND(EmbeddingMonitor):
         self.target_sizes = tuple(int(s) for s in target_sizes)
         self.predictor_sizes = tuple(int(s) for s in predictor_sizes)
         self.epochs, self.lr, self.batch_size, self.seed = int(epochs), float(lr), int(batch_size), int(seed)
-        self.target_: nn.Module | None = None
-        self.predictor_: nn.Module | None = None
-
-    def _params(self):
-        return {"target_sizes": list(self.target_sizes), "predictor_sizes": list(self.predictor_sizes),
-                "epochs": self.epochs, "lr": self.lr, "batch_size": self.batch_size, "seed": self.seed,
-                "embedding_module": self.embedding_module}
 
     def fit(self, reference) -> "RND":
         return self.fit_embeddings(self.reference_embeddings(reference))
@@ -172,11 +159,11 @@ class RND(EmbeddingMonitor):
                     loss.backward()
                     optimiser.step()
         self.predictor_.requires_grad_(False)
+        self._fitted_on_policy()
         return self
 
     @torch.no_grad()
     def score_embeddings(self, e: np.ndarray) -> np.ndarray:
-        if self.predictor_ is None:
-            raise RuntimeError("RND is not fitted: call fit(reference) first")
+        self.check_is_fitted()
         x = (torch.as_tensor(e, dtype=torch.float32) - self.mean_) / self.std_
         return (self.predictor_(x) - self.target_(x)).norm(dim=1).numpy()

@@ -5,8 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ..perturb.adapters import batch_size
-from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed, sample_factors
+from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed
 from ..perturb.targets import PRESETS, policy_type, resolve_targets
 from ..scoring import chunk_variance
 from .base import Monitor
@@ -30,7 +29,8 @@ class PFD(Monitor):
         rank: r = min(rank, d_out, d_in) per target.
         num_variants: K, including the unperturbed variant 0.
         targets: ``"auto"`` (preset of the policy type) or glob pattern(s)
-            over ``nn.Linear`` module names.
+            over ``nn.Linear`` module names; ``target_names`` holds what they
+            resolve to.
         seed: factors of episode e come from (seed, e); reproducible.
         mode: ``"batched"`` (variants along the batch axis) or
             ``"sequential"`` (K passes).
@@ -40,8 +40,10 @@ class PFD(Monitor):
             variants in one pass.  ``False`` puts all K in one pass; the
             executed chunk then equals the unmonitored one up to float
             rounding (batch size changes the order of BLAS reductions).
-        batch_dim: batch axis inside the target layers (``None``: the
-            preset's, else 0; ACT's sequence-first layers use 1).
+        batch_dim: batch axis inside the target layers (``None``: per layer,
+            from the policy type's layouts, e.g. 1 in ACT's sequence-first
+            transformers, else 0).  Every call checks that the axis holds the
+            pass's rows and raises otherwise.
 
     Example:
         >>> pfd = PFD(policy, sigma=0.1, num_variants=5, seed=0)  # doctest: +SKIP
@@ -50,7 +52,7 @@ class PFD(Monitor):
     """
 
     name = "pfd"
-    calibration_exempt = ("seed", "mode", "exact_base")
+    calibration_exempt = ("seed", "mode", "exact_base", "batch_dim")
 
     def __init__(
         self,
@@ -81,60 +83,47 @@ class PFD(Monitor):
         self.sigma = float(sigma)
         self.rank = int(rank)
         self.num_variants = int(num_variants)
-        self.targets_spec = targets
-        self.targets = resolve_targets(policy, targets)
+        self.targets = targets
         self.seed = int(seed)
         self.mode = mode
+        self.batch_dim = batch_dim
         self.exact_base = bool(exact_base)
-        if batch_dim is None:
-            batch_dim = preset.batch_dim if (preset is not None and targets == "auto") else 0
-        self.batch_dim = int(batch_dim)
-        self._entry_factors: list[dict] = []
-        self._stacked: dict[str, LowRankFactors] | None = None
+        #: the nn.Linear modules perturbed, resolved from ``targets``
+        self.target_names = resolve_targets(policy, targets)
+        # The batch axis is a property of each layer, not of how it was selected: the policy type's
+        # layouts hold for explicit names too; the hooks check the size at every call.
+        self.batch_dims = {
+            name: int(batch_dim) if batch_dim is not None else (preset.batch_dim(name) if preset else 0)
+            for name in self.target_names
+        }
+        self._factors: dict[str, LowRankFactors] | None = None
 
-    def _params(self):
-        return {
-            "sigma": self.sigma,
-            "rank": self.rank,
-            "num_variants": self.num_variants,
-            "targets": list(self.targets),
-            "seed": self.seed,
-            "mode": self.mode,
-            "exact_base": self.exact_base,
+    def settings(self):
+        # The resolved names, so that "auto" and the same names given explicitly calibrate alike.
+        return {**super().settings(), "targets": list(self.target_names)}
+
+    def _resize_entries(self, num_entries: int) -> None:
+        modules = dict(self.policy.named_modules())
+        self._factors = {
+            name: LowRankFactors.empty(modules[name], self.num_variants - 1, num_entries, self.rank)
+            for name in self.target_names
         }
 
     def _start_entry(self, index: int, episode: int) -> None:
         generator = episode_generator(self.seed, episode)
         modules = dict(self.policy.named_modules())
-        factors = {
-            name: sample_factors(modules[name], self.num_variants - 1, self.rank, self.sigma, generator)
-            for name in self.targets
-        }
-        if index == len(self._entry_factors):
-            self._entry_factors.append(factors)
-        else:
-            self._entry_factors[index] = factors
-        self._stacked = None
-
-    def _resize_entries(self, num_entries: int) -> None:
-        self._entry_factors = []
-        self._stacked = None
+        for name in self.target_names:
+            self._factors[name].fill(index, modules[name], self.sigma, generator)
 
     @property
-    def factors_(self) -> dict[str, LowRankFactors] | None:
-        """Per target, the factors of every entry stacked along axis 1."""
-        if not self._entry_factors:
-            return None
-        if self._stacked is None:
-            self._stacked = {
-                name: LowRankFactors.stack([entry[name] for entry in self._entry_factors]) for name in self.targets
-            }
-        return self._stacked
+    def factors(self) -> dict[str, LowRankFactors] | None:
+        """Per target, the factors of every entry ((K-1, E, ...) tensors); ``None`` before the first reset."""
+        return self._factors
 
     @property
     def extra_bytes(self) -> int:
-        """Memory held for the perturbation: the factors only."""
-        return sum(f.nbytes for f in (self.factors_ or {}).values())
+        """Bytes of the factors, the only memory the perturbation holds (one copy)."""
+        return sum(f.nbytes for f in (self._factors or {}).values())
 
     @torch.no_grad()
     def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
@@ -158,13 +147,15 @@ class PFD(Monitor):
             groups = [range(0, 1), range(1, K)]
         else:
             groups = [range(0, K)]
-        factors = self.factors_
+        factors = self._factors
         passes = [
             Pass(
                 copies=len(v),
                 noise=repeat_noise(noise, len(v)),
-                context=lambda v=v: perturbed(self.policy, factors, v, batch_dim=self.batch_dim),
+                context=lambda v=v: perturbed(
+                    self.policy, factors, v, batch_dim=self.batch_dims, rows=len(v) * B
+                ),
             )
             for v in groups
         ]
-        return run_passes(self.adapter, batch, passes, self.adapter.can_share_prefix(self.targets))
+        return run_passes(self.adapter, batch, passes, self.adapter.can_share_prefix(self.target_names))

@@ -148,7 +148,7 @@ class Recorder(Monitor):
 
     def finish(self, index: int = 0, success: bool | None = None, seed: int | None = None, **meta) -> RecordedRollout:
         """The recorded episode of entry ``index``."""
-        episode = self.episodes_[index] if seed is None and self.episodes_ else seed
+        episode = self._episodes[index] if seed is None and self._episodes else seed
         return RecordedRollout(list(self._current[index]), success=success, seed=episode, meta=meta)
 
 

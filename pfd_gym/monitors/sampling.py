@@ -45,9 +45,6 @@ class Sampling(Monitor):
         self.mode = mode
         self._generators: list[torch.Generator] = []
 
-    def _params(self):
-        return {"num_samples": self.num_samples, "seed": self.seed, "mode": self.mode}
-
     def _resize_entries(self, num_entries: int) -> None:
         self._generators = []
 

@@ -47,15 +47,30 @@ class LowRankFactors:
     """Factors of the K-1 perturbed variants of one target layer for E entries.
 
     ``A`` is (K-1, E, d_out, r) and already carries sigma / sqrt(d_in);
-    ``B`` is (K-1, E, d_in, r).
+    ``B`` is (K-1, E, d_in, r).  This is the only copy the monitor holds:
+    entries are written into it in place (:meth:`fill`), so the hooks read
+    the same storage and nothing is stacked per call.
     """
 
     A: torch.Tensor
     B: torch.Tensor
 
     @classmethod
-    def stack(cls, per_entry: list[tuple[torch.Tensor, torch.Tensor]]) -> "LowRankFactors":
-        return cls(A=torch.stack([a for a, _ in per_entry], dim=1), B=torch.stack([b for _, b in per_entry], dim=1))
+    def empty(cls, layer: nn.Linear, num_perturbed: int, num_entries: int, rank: int) -> "LowRankFactors":
+        """Storage for ``num_entries`` entries of ``layer``'s factors, on the layer's device and dtype."""
+        d_out, d_in = layer.weight.shape
+        r = min(rank, d_out, d_in)
+        w = layer.weight
+        return cls(
+            A=torch.empty(num_perturbed, num_entries, d_out, r, device=w.device, dtype=w.dtype),
+            B=torch.empty(num_perturbed, num_entries, d_in, r, device=w.device, dtype=w.dtype),
+        )
+
+    def fill(self, entry: int, layer: nn.Linear, sigma: float, generator: torch.Generator) -> None:
+        """Draw entry ``entry``'s factors (as :func:`sample_factors`) into the storage."""
+        A, B = sample_factors(layer, self.A.shape[0], self.A.shape[-1], sigma, generator)
+        self.A[:, entry].copy_(A)
+        self.B[:, entry].copy_(B)
 
     @property
     def num_entries(self) -> int:
@@ -92,50 +107,68 @@ def _entries(factors: LowRankFactors, rows: int, name: str) -> int:
     return E
 
 
-def _variants_hook(factors: LowRankFactors, variants: range, batch_dim: int, name: str):
+def _variants_hook(factors: LowRankFactors, variants: range, batch_dim: int, name: str, rows: int | None):
     """Hook for the variants in ``variants`` riding along the batch axis, variant-major.
 
     Group g of the batch axis is variant ``variants[g]``; variant 0 gets no
-    path, variant k >= 1 gets factors k-1.
+    path, variant k >= 1 gets factors k-1.  ``rows`` is the number of rows the
+    pass puts on the batch axis (variants x batch entries); a layer whose input
+    has another size there lays out its batch elsewhere, and splitting it into
+    variants would perturb the wrong rows, so it is refused.
     """
     groups = len(variants)
     skip = 1 if variants.start == 0 else 0  # variant 0 rides along unperturbed
     first = variants.start + skip - 1
 
     def hook(module, args, output):
-        size = args[0].shape[batch_dim]
-        if size % groups:
+        shape = tuple(args[0].shape)
+        size = shape[batch_dim] if -len(shape) <= batch_dim < len(shape) else None
+        expected = rows if rows is not None else size
+        if size is None or size != expected or size % groups:
+            fits = [d for d, n in enumerate(shape[:-1]) if n == expected]
+            hint = f"; axis {fits[0]} has that size: pass batch_dim={fits[0]}" if len(fits) == 1 else ""
             raise RuntimeError(
-                f"PFD target {name!r} saw {size} entries along its batch axis (dim {batch_dim}), which is not "
-                f"a multiple of the {groups} variants in this pass; the layer probably lays out its batch on "
-                f"another axis (pass batch_dim=...) or runs before the point where variants split"
+                f"PFD target {name!r}: its input has shape {shape}, but this pass carries {expected} rows "
+                f"({groups} variant(s) x the batch) and axis {batch_dim}, taken as the batch axis, does not hold "
+                f"them{hint}. The layer lays out its batch on another axis (ACT's transformer is sequence-first) "
+                f"or runs before the point where variants split; pass batch_dim=... or other targets"
             )
         E = _entries(factors, size // groups, name)
         x, _ = _split(args[0], batch_dim, (groups, E))
-        out, shape = _split(output, batch_dim, (groups, E))
+        out, moved_shape = _split(output, batch_dim, (groups, E))
         delta = factors.delta(x[skip:], slice(first, first + groups - skip)).to(out.dtype)
         out = torch.cat([out[:skip], out[skip:] + delta], dim=0) if skip else out + delta
-        return out.reshape(shape).movedim(0, batch_dim)
+        return out.reshape(moved_shape).movedim(0, batch_dim)
 
     return hook
 
 
 @contextmanager
-def perturbed(model: nn.Module, factors: dict[str, LowRankFactors], variants: range, *, batch_dim: int = 0):
+def perturbed(
+    model: nn.Module,
+    factors: dict[str, LowRankFactors],
+    variants: range,
+    *,
+    batch_dim: int | dict[str, int] = 0,
+    rows: int | None = None,
+):
     """Attach the low-rank paths for the duration of the block, then remove them.
 
     The batch axis of the block's forward pass holds the variants
     ``variants`` (a range of variant indices), variant-major: ``range(K)`` is
     all K in one pass, ``range(1, K)`` the perturbed ones, ``range(k, k + 1)``
-    one variant (the sequential fallback).  Hooks are removed even when the
-    block raises.
+    one variant (the sequential fallback).  ``batch_dim`` is that axis inside
+    the targets (one int, or one per target name); ``rows``, when given, is
+    the size it must have (variants x batch), checked at every call.  Hooks
+    are removed even when the block raises.
     """
     modules = dict(model.named_modules())
     handles = []
     try:
         if not (len(variants) == 1 and variants.start == 0):
             for name, f in factors.items():
-                handles.append(modules[name].register_forward_hook(_variants_hook(f, variants, batch_dim, name)))
+                dim = batch_dim[name] if isinstance(batch_dim, dict) else batch_dim
+                handles.append(modules[name].register_forward_hook(_variants_hook(f, variants, dim, name, rows)))
         yield
     finally:
         for handle in handles:

@@ -21,8 +21,17 @@ class TargetPreset:
 
     pattern: str  # glob over module names
     skip_first: bool = True  # leave the layer with the lowest index unperturbed
-    batch_dim: int = 0  # batch (and variant) axis of the targets' inputs and outputs
     sigma: float = 0.1  # default perturbation scale; choose it on in-distribution data
+    # (glob over module names, batch axis) for the layers whose inputs do not put the batch on axis 0;
+    # it holds for any target of the policy, preset or not
+    layouts: tuple[tuple[str, int], ...] = ()
+
+    def batch_dim(self, name: str) -> int:
+        """The batch (and variant) axis of module ``name``'s input and output."""
+        for pattern, dim in self.layouts:
+            if fnmatch.fnmatchcase(name, pattern):
+                return dim
+        return 0
 
 
 PRESETS: dict[str, TargetPreset] = {
@@ -33,8 +42,12 @@ PRESETS: dict[str, TargetPreset] = {
     "pi05": TargetPreset(
         "model.paligemma_with_expert.paligemma.model.language_model.layers.*.mlp.down_proj", sigma=0.6
     ),
-    # ACT's transformer is sequence-first: (S, B, D) inside its layers.
-    "act": TargetPreset("model.encoder.layers.*.linear2", batch_dim=1, sigma=0.05),
+    # ACT's transformers (encoder, decoder, VAE encoder) are sequence-first: (S, B, D) inside their layers.
+    "act": TargetPreset(
+        "model.encoder.layers.*.linear2",
+        sigma=0.05,
+        layouts=(("model.encoder.*", 1), ("model.decoder.*", 1), ("model.vae_encoder.*", 1)),
+    ),
 }
 
 
