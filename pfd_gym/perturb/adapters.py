@@ -146,13 +146,63 @@ class SmolVLAAdapter(PolicyAdapter):
 class PiAdapter(PolicyAdapter):
     """pi0 / pi0.5: ``predict_action_chunk(batch, noise=...)`` forwards noise to ``sample_actions``.
 
-    pi0's action expert reads the state again at every denoising step, so the
-    prefix is not shared; the batch is repeated instead.
+    ``sample_actions`` embeds the prefix first (``PI0Pytorch.embed_prefix`` /
+    ``PI05Pytorch.embed_prefix``: every camera through SigLIP and the
+    projector, the language tokens through the embedding table); the PaliGemma
+    language model then runs once on that prefix to fill the KV cache, and the
+    action expert runs once per denoising step on the cache.  Every perturbed
+    layer of the preset (the language model's ``down_proj``) runs after
+    ``embed_prefix``, so with targets there it runs once at batch B for all
+    variants and its outputs are repeated for each copy of a pass.  pi0's
+    expert also reads the state at every denoising step (``embed_suffix``), so
+    ``prepare_state`` is repeated alongside; pi0.5 carries the state in its
+    language tokens and has no ``prepare_state``.
     """
+
+    fanout_prefixes = (
+        "model.paligemma_with_expert.paligemma.model.language_model.",
+        "model.paligemma_with_expert.gemma_expert.",
+        "model.state_proj",
+        "model.action_in_proj",
+        "model.action_out_proj",
+        "model.action_time_mlp_",  # pi0
+        "model.time_mlp_",  # pi0.5
+    )
 
     @property
     def stochastic(self) -> bool:
         return True
+
+    @contextmanager
+    def shared_prefix(self, copies: int, cache: dict):
+        """The first pass computes ``embed_prefix`` and keeps it in ``cache``; later passes reuse it."""
+
+        def repeat(t: torch.Tensor) -> torch.Tensor:
+            return t if copies == 1 else t.repeat(copies, *([1] * (t.ndim - 1)))
+
+        model, policy = self.policy.model, self.policy
+        embed_prefix = model.embed_prefix
+
+        def embed_prefix_shared(*args, **kwargs):
+            if "prefix" not in cache:
+                cache["prefix"] = embed_prefix(*args, **kwargs)
+            return tuple(repeat(t) for t in cache["prefix"])
+
+        patched = [(model, "embed_prefix", embed_prefix_shared)]
+        if hasattr(type(policy), "prepare_state"):  # pi0 only
+            prepare_state = policy.prepare_state
+            patched.append((policy, "prepare_state", lambda batch: repeat(prepare_state(batch))))
+        saved = [(obj, name, vars(obj).get(name)) for obj, name, _ in patched]
+        try:
+            for obj, name, fn in patched:
+                setattr(obj, name, fn)
+            yield
+        finally:
+            for obj, name, own in saved:
+                if own is not None:
+                    setattr(obj, name, own)
+                else:
+                    vars(obj).pop(name, None)
 
 
 _ADAPTERS = {"smolvla": SmolVLAAdapter, "pi0": PiAdapter, "pi05": PiAdapter}
