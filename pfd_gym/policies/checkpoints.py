@@ -8,9 +8,12 @@ pretrained-model directory (``config.json``, ``model.safetensors``, the
 pre/post-processor JSON files with the dataset statistics in their
 ``.safetensors`` state files) plus ``training.json`` (how it was made).
 It holds no absolute path: SmolVLA's ``vlm_model_name`` and its tokenizer name
-are stored as the repository-relative ``pfd_gym/assets/tiny_smolvlm`` and
-re-pointed at `TINY_VLM_DIR` on load, so the directory works from any checkout
-and with plain lerobot too when run from the repository root.
+are stored as the repository-relative name of the shipped backbone directory it
+was trained on (``pfd_gym/assets/tiny_smolvlm``, ``pfd_gym/assets/smolvlm_256x8``,
+...; `pfd_gym.policies.tiny_vlm.vlm_reference`) and re-pointed at that directory
+of the installed package on load (`resolve_vlm_dir`), so the directory works
+from any checkout and working directory, and with plain lerobot too when run
+from the repository root.
 
 Weights may be stored in float16 or bfloat16 to keep a checkpoint small (ACT's
 resnet18 is 45 MB in float32); they are cast back to float32 on load, so the
@@ -26,11 +29,13 @@ from pathlib import Path
 from typing import Any
 
 from .factory import TINY_VLM_DIR
+from .tiny_vlm import resolve_vlm_dir, vlm_reference
 
 #: Where the shipped checkpoints live.
 CHECKPOINTS_DIR = Path(__file__).resolve().parents[1] / "assets" / "checkpoints"
-#: What a checkpoint stores instead of the absolute path of the tiny SmolVLM.
-VLM_PLACEHOLDER = "pfd_gym/assets/tiny_smolvlm"
+#: What a checkpoint stores instead of the absolute path of the tiny SmolVLM
+#: (other shipped backbones: ``pfd_gym/assets/<dir>``, see `vlm_reference`).
+VLM_PLACEHOLDER = vlm_reference(TINY_VLM_DIR)
 TRAINING_RECORD = "training.json"
 _MODEL_FILE = "model.safetensors"
 _DTYPE_KEY = "pfd_gym_weights_dtype"
@@ -108,10 +113,11 @@ def export_checkpoint(
 
     config = json.loads((dst / "config.json").read_text())
     if "vlm_model_name" in config:
-        config["vlm_model_name"] = VLM_PLACEHOLDER
+        vlm = vlm_reference(config["vlm_model_name"])
+        config["vlm_model_name"] = vlm
+        for f in dst.glob("policy_*processor.json"):
+            _rewrite_json(f, lambda d: _point_tokenizer(d, vlm))
     (dst / "config.json").write_text(json.dumps(config, indent=4))
-    for f in dst.glob("policy_*processor.json"):
-        _rewrite_json(f, lambda d: _point_tokenizer(d, VLM_PLACEHOLDER))
 
     record = dict(training or {})
     record.pop("pretrained_dir", None)
@@ -137,14 +143,15 @@ def load_reference_policy(name: str | Path, device: str = "cpu") -> tuple[Any, A
     path = reference_policy_dir(name)
     config = PreTrainedConfig.from_pretrained(path)
     config.device = device
-    vlm = str(TINY_VLM_DIR)
+    vlm = None
     if hasattr(config, "vlm_model_name"):
+        vlm = str(resolve_vlm_dir(config.vlm_model_name))
         config.vlm_model_name = vlm
     policy = get_policy_class(config.type).from_pretrained(path, config=config, strict=True)
     policy.float()  # weights stored in float16 / bfloat16 come back as float32
     policy.eval()
     pre_overrides: dict[str, Any] = {"device_processor": {"device": device}}
-    if config.type == "smolvla":
+    if vlm is not None:
         pre_overrides["tokenizer_processor"] = {"tokenizer_name": vlm}
     preprocessor, postprocessor = make_pre_post_processors(
         config,
