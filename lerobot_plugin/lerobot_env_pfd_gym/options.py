@@ -36,7 +36,8 @@ class MonitorConfig:
     record_reference: str | None = None
     # End an episode at its first alarm (one monitor and a threshold).
     terminate_on_alarm: bool = False
-    # ACE: the env's action scale for delta actions (Meta-World: 0.01); None treats actions as absolute.
+    # ACE: the env's action scale for delta actions (Meta-World: 0.01, pfd_gym.envs.METAWORLD_ACTION_SCALE);
+    # None treats actions as absolute. Delta positions are unnormalised with the policy's processor statistics.
     ace_scale: float | None = 0.01
     # PCA-KMeans sizes.
     n_components: int = 8

@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from pfd_gym.calibration import CalibrationRecord, settings_for
-from pfd_gym.monitors import ACE, MONITORS, PFD, RND, PCAKMeans, Recorder, ReferenceSet, Sampling, score_rollouts
+from pfd_gym.monitors import Recorder, ReferenceSet, make_monitor, score_rollouts
 from pfd_gym.wrapper import PFDMonitorVectorWrapper
 
 from .options import MonitorConfig
@@ -62,25 +62,27 @@ class MonitorSession:
         self._policy = None
 
     # ---- monitors
-    def build(self, name: str, policy):
+    def options(self, name: str) -> dict[str, Any]:
+        """The ``make_monitor`` keywords of monitor ``name`` from the ``--monitor.*`` options."""
         c = self.cfg
-        if name == "pfd":
-            return PFD(policy, sigma=c.sigma, rank=c.rank, num_variants=c.num_variants, seed=c.seed)
-        if name == "sampling":
-            return Sampling(policy, num_samples=c.num_variants, seed=c.seed)
-        if name == "ace":
-            kind = {"positions": "delta", "scale": c.ace_scale} if c.ace_scale else {"positions": "absolute"}
-            return ACE(policy, num_samples=c.num_variants, seed=c.seed, **kind)
-        if name == "pca_kmeans":
-            return PCAKMeans(policy, n_components=c.n_components, n_clusters=c.n_clusters, seed=c.seed)
-        if name == "rnd":
-            return RND(policy, epochs=c.rnd_epochs, seed=c.seed)
-        raise ValueError(f"unknown monitor {name!r}; choose from {', '.join(MONITORS)}")
+        return {
+            "pfd": {"sigma": c.sigma, "rank": c.rank, "num_variants": c.num_variants, "seed": c.seed},
+            "sampling": {"num_variants": c.num_variants, "seed": c.seed},
+            "ace": {"num_variants": c.num_variants, "seed": c.seed,
+                    **({"positions": "delta", "scale": c.ace_scale} if c.ace_scale else {"positions": "absolute"})},
+            "pca_kmeans": {"n_components": c.n_components, "n_clusters": c.n_clusters, "seed": c.seed},
+            "rnd": {"epochs": c.rnd_epochs, "seed": c.seed},
+        }[name]
 
-    def monitors(self, policy) -> dict[str, Any]:
+    def build(self, name: str, policy, preprocessor=None, postprocessor=None):
+        return make_monitor(
+            name, policy, preprocessor=preprocessor, postprocessor=postprocessor, **self.options(name)
+        )
+
+    def monitors(self, policy, preprocessor=None, postprocessor=None) -> dict[str, Any]:
         if self._monitors is None:
             self._policy = policy
-            self._monitors = {name: self.build(name, policy) for name in self.cfg.names}
+            self._monitors = {name: self.build(name, policy, preprocessor, postprocessor) for name in self.cfg.names}
             needing = [m for m in self._monitors.values() if m.requires_reference]
             if needing:
                 if not self.cfg.reference:
@@ -106,7 +108,7 @@ class MonitorSession:
 
     # ---- rollouts
     def run_rollout(self, original_rollout, env, policy, seeds=None, **kwargs):
-        monitors = self.monitors(policy)
+        monitors = self.monitors(policy, kwargs.get("preprocessor"), kwargs.get("postprocessor"))
         monitor = next(iter(monitors.values())) if self.online else Recorder(policy)
         wrapped = EpisodeCollector(
             env,

@@ -24,12 +24,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from ..monitors import MONITORS, RecordedRollout, Recorder, ReferenceSet, load_rollouts, save_rollouts, score_rollouts
-from .policies import load_policy, normalizer_stats
+from ..monitors import RecordedRollout, Recorder, ReferenceSet, load_rollouts, make_monitor, save_rollouts, score_rollouts
+from .policies import load_policy
 from .store import _atomic, read_pickle, write_json, write_pickle
-
-#: Meta-World moves the hand by action / 100 per step (ACE's delta positions)
-METAWORLD_ACTION_SCALE = 0.01
 
 
 def init_worker() -> None:
@@ -192,20 +189,19 @@ def summary_path(out: str | Path) -> Path:
 def build_monitor(loaded, spec: dict):
     """The monitor of ``spec`` (``method`` plus its keyword arguments) for a loaded policy.
 
-    ACE on Meta-World: delta positions, scale 0.01 (the hand moves by
-    action / 100), the policy's normaliser statistics to unnormalise action
-    and state.  Raises ``ValueError`` where a method does not apply (Sampling
-    and ACE for a deterministic policy).
+    Built by `pfd_gym.monitors.make_monitor` with the policy's processors, as
+    the wrapper and the plugin build it; ACE on Meta-World gets delta
+    positions at the env's action scale.  Raises ``ValueError`` where a method
+    does not apply (Sampling and ACE for a deterministic policy).
     """
+    from ..envs import METAWORLD_ACTION_SCALE
+
     kwargs = {k: v for k, v in spec.items() if k != "method"}
-    method = spec["method"]
-    if method == "ace":
-        stats = normalizer_stats(loaded)
-        kwargs.setdefault("positions", "delta")
+    if spec["method"] == "ace":
         kwargs.setdefault("scale", METAWORLD_ACTION_SCALE)
-        kwargs.setdefault("action_stats", stats["action"])
-        kwargs.setdefault("state_stats", stats["observation.state"])
-    return MONITORS[method](loaded.policy, **kwargs)
+    return make_monitor(
+        spec["method"], loaded.policy, preprocessor=loaded.preprocessor, postprocessor=loaded.postprocessor, **kwargs
+    )
 
 
 def load_fitted(loaded, spec: dict, path: str | Path):

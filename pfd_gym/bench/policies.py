@@ -5,8 +5,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-
 #: random-weight policies (seeded, identical in every process); for tests and smoke runs
 TINY_RANDOM = ("tiny-random-smolvla", "tiny-random-act")
 #: executed actions per chunk of the tiny random policies (as the reference policies: 5 of 10)
@@ -76,49 +74,3 @@ def load_policy(name: str) -> LoadedPolicy:
     )
     _CACHE[name] = loaded
     return loaded
-
-
-def _step_stats(pipeline, key: str) -> dict | None:
-    for step in getattr(pipeline, "steps", []):
-        stats = getattr(step, "_tensor_stats", None) or getattr(step, "stats", None) or {}
-        if key in stats and "mean" in stats[key] and "std" in stats[key]:
-            entry = stats[key]
-            return {k: np.asarray(_numpy(entry[k]), dtype=np.float64) for k in ("mean", "std")}
-    return None
-
-
-def _numpy(value):
-    try:
-        return value.detach().cpu().numpy()
-    except AttributeError:
-        return np.asarray(value)
-
-
-def _mean_std(pipeline, feature_type) -> bool:
-    for step in getattr(pipeline, "steps", []):
-        norm_map = getattr(step, "norm_map", None)
-        if norm_map:
-            mode = norm_map.get(feature_type)
-            return mode is not None and str(getattr(mode, "value", mode)).upper() == "MEAN_STD"
-    return False
-
-
-def normalizer_stats(loaded: LoadedPolicy) -> dict[str, dict | None]:
-    """Mean / std of ``action`` and ``observation.state`` from the policy's processors.
-
-    These undo the policy's MEAN_STD normalisation for ACE's positions.  A
-    policy without statistics (the random tiny ones: their processors hold
-    none and pass values through) gives ``None``.
-    """
-    from lerobot.configs import FeatureType
-
-    out = {}
-    for key, ftype in (("action", FeatureType.ACTION), ("observation.state", FeatureType.STATE)):
-        stats = _step_stats(loaded.postprocessor, key) or _step_stats(loaded.preprocessor, key)
-        pipeline = loaded.postprocessor if key == "action" else loaded.preprocessor
-        if stats is not None and not _mean_std(pipeline, ftype):
-            raise ValueError(
-                f"{loaded.name}: {key} is not MEAN_STD-normalised; ACE's delta positions need mean/std statistics"
-            )
-        out[key] = None if stats is None else {k: v.tolist() for k, v in stats.items()}
-    return out

@@ -18,6 +18,7 @@ MUJOCO_GL = choose_mujoco_gl()
 
 import gymnasium as gym  # noqa: E402
 
+from .metaworld_env import ACTION_SCALE as METAWORLD_ACTION_SCALE  # noqa: E402
 from .metaworld_env import DEFAULT_MAX_EPISODE_STEPS, MetaWorldShiftEnv  # noqa: E402
 from .render import CAMERAS, CameraPose  # noqa: E402
 from .shifts import DEFAULT_STRENGTH, ENV_FACTORS, SHIFTS  # noqa: E402
@@ -43,6 +44,7 @@ __all__ = [
     "DEFAULT_STRENGTH",
     "ENV_FACTORS",
     "ENV_ID",
+    "METAWORLD_ACTION_SCALE",
     "MUJOCO_GL",
     "SHIFTS",
     "SUITES",

@@ -39,6 +39,10 @@ from .tasks import TASK_DESCRIPTIONS, check_task
 #: slower learned policy.
 DEFAULT_MAX_EPISODE_STEPS = 200
 
+#: Meta-World moves the hand by action / 100 per step (its ``action_scale``): the
+#: scale of ACE's delta positions on these envs.
+ACTION_SCALE = 0.01
+
 # Meta-World resets keep drawing until object and goal are far enough apart; a
 # draw that can never satisfy that must fail loudly, not hang.
 _MAX_DRAWS_PER_RESET = 1000

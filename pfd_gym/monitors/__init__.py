@@ -1,8 +1,9 @@
 """Runtime failure monitors behind one interface: ``reset``, ``predict``, ``fit``, ``settings``."""
 
 from .ace import ACE, AbsolutePositions, DeltaPositions
-from .base import Monitor, describe_policy
+from .base import Monitor, NotFittedError, describe_policy, weights_fingerprint
 from .embedding import RND, EmbeddingMonitor, PCAKMeans
+from .factory import MONITORS, make_monitor, normalizer_stats
 from .pfd import PFD
 from .reference import (
     RecordedInference,
@@ -15,9 +16,6 @@ from .reference import (
 )
 from .sampling import Sampling
 
-#: monitors by name, as the plugin and the benchmark select them
-MONITORS = {m.name: m for m in (PFD, Sampling, ACE, PCAKMeans, RND)}
-
 __all__ = [
     "ACE",
     "MONITORS",
@@ -27,6 +25,7 @@ __all__ = [
     "DeltaPositions",
     "EmbeddingMonitor",
     "Monitor",
+    "NotFittedError",
     "PCAKMeans",
     "RecordedInference",
     "RecordedRollout",
@@ -35,6 +34,9 @@ __all__ = [
     "Sampling",
     "describe_policy",
     "load_rollouts",
+    "make_monitor",
+    "normalizer_stats",
     "save_rollouts",
     "score_rollouts",
+    "weights_fingerprint",
 ]

@@ -42,7 +42,8 @@ class PFDMonitorWrapper(gym.Wrapper):
     Args:
         env: any Gymnasium env (a vector env needs :class:`PFDMonitorVectorWrapper`).
         policy: the lerobot policy that drives it.
-        monitor: a pfd-gym monitor of ``policy``; ``None`` builds PFD with the preset defaults.
+        monitor: a pfd-gym monitor of ``policy``, or a monitor name for
+            `pfd_gym.monitors.make_monitor` (``None``: PFD with the preset defaults).
         threshold: a float, a :class:`~pfd_gym.CalibrationRecord` or a path to one.
         terminate_on_alarm: end the episode (``terminated=True``) on the first alarm.
         window: T_w, the number of inferences U_t averages over.
@@ -61,7 +62,7 @@ class PFDMonitorWrapper(gym.Wrapper):
         self,
         env: gym.Env,
         policy: nn.Module,
-        monitor: Monitor | None = None,
+        monitor: Monitor | str | None = None,
         threshold=None,
         terminate_on_alarm: bool = False,
         window: int = 5,

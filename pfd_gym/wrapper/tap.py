@@ -10,7 +10,7 @@ import numpy as np
 from torch import nn
 
 from ..calibration import CalibrationRecord, settings_for
-from ..monitors import PFD, Monitor
+from ..monitors import Monitor, make_monitor
 
 
 class PolicyTap:
@@ -76,9 +76,10 @@ class PolicyTap:
         return out
 
 
-def build_monitor(policy: nn.Module, monitor: Monitor | None) -> Monitor:
-    if monitor is None:
-        return PFD(policy)
+def build_monitor(policy: nn.Module, monitor: Monitor | str | None) -> Monitor:
+    """The wrapper's monitor: a monitor object, a name for `pfd_gym.monitors.make_monitor`, or None for PFD."""
+    if monitor is None or isinstance(monitor, str):
+        return make_monitor(monitor or "pfd", policy)
     if not isinstance(monitor, Monitor):
         raise TypeError(f"monitor must be a pfd_gym monitor (PFD, Sampling, ...), got {type(monitor).__name__}")
     if monitor.policy is not policy:

@@ -49,7 +49,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         self,
         env: gym.vector.VectorEnv,
         policy: nn.Module,
-        monitor: Monitor | None = None,
+        monitor: Monitor | str | None = None,
         threshold=None,
         terminate_on_alarm: bool = False,
         window: int = 5,
