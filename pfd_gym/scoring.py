@@ -76,15 +76,44 @@ class RunningWindow:
         return max(self.trace) if self.trace else float("nan")
 
 
+#: ACE's grid for one horizon step starts this fraction of the K points' spread below their
+#: minimum (FIPER's ``_entropy_endpoints``, repeated in UQ-VLA: a 1% buffer on either side)
+ACE_GRID_BUFFER = 0.01
+
+
+def ace_cell_size(points: ArrayLike, cell_fraction: float = 0.03) -> np.ndarray:
+    """ACE's cell size per axis from every reference-set prediction (FIPER, UQ-VLA).
+
+    ``points`` (..., axes) are the binned points of every prediction of the
+    reference set (all rollouts, inferences, samples and horizon steps); the
+    cell along an axis is ``cell_fraction`` x their range (max - min) on it.
+    An axis on which they do not vary takes the largest range of the others,
+    as FIPER does.  Raises ``ValueError`` when no axis varies.
+    """
+    pts = points.detach().cpu().double().numpy() if isinstance(points, torch.Tensor) else np.asarray(points, float)
+    if pts.ndim < 1 or pts.shape[-1] < 1 or pts.size == 0:
+        raise ValueError(f"points must have shape (..., axes) with at least one point, got {pts.shape}")
+    if not cell_fraction > 0:
+        raise ValueError(f"cell_fraction must be > 0, got {cell_fraction}")
+    flat = pts.reshape(-1, pts.shape[-1])
+    ranges = flat.max(axis=0) - flat.min(axis=0)
+    if not np.isfinite(ranges).all():
+        raise ValueError(f"the reference points are not all finite (ranges {ranges})")
+    if not (ranges > 0).any():
+        raise ValueError("the reference predictions do not vary along any axis; cannot size ACE's grid")
+    ranges = np.where(ranges > 0, ranges, ranges.max())
+    return float(cell_fraction) * ranges
+
+
 def action_conditional_entropy(points: ArrayLike, cell_size) -> np.ndarray:
     """ACE (FIPER): mean over horizon steps of the base-2 entropy of K points on a grid.
 
-    ``points`` is (K, B, H, 3): the K sampled chunks as end-effector
-    positions.  For each entry and horizon step the grid starts at that step's
-    minimum (and reaches past its maximum), with cells of ``cell_size`` per
-    axis; the K points are binned and the Shannon entropy of the counts is
-    taken.  Returns (B,) in bits: 0 when all points share a cell, log2(m) when
-    they fall evenly into m cells.
+    ``points`` is (K, B, H, axes): the K sampled chunks' binned points.  For
+    each entry and horizon step the grid along each axis starts 1% of that
+    step's spread (max - min over the K points) below the step's minimum
+    (FIPER's buffer) and has cells of ``cell_size``; the K points are binned
+    and the Shannon entropy of the counts is taken.  Returns (B,) in bits: 0
+    when all points share a cell, log2(m) when they fall evenly into m cells.
     """
     pts = points.detach().cpu().double().numpy() if isinstance(points, torch.Tensor) else np.asarray(points, float)
     if pts.ndim != 4:
@@ -93,13 +122,14 @@ def action_conditional_entropy(points: ArrayLike, cell_size) -> np.ndarray:
     if cell.shape != (pts.shape[-1],) or not (cell > 0).all():
         raise ValueError(f"cell_size must be {pts.shape[-1]} positive numbers, got {cell_size}")
     K, B, H, _ = pts.shape
+    lo, hi = pts.min(axis=0), pts.max(axis=0)  # (B, H, axes)
+    start = lo - ACE_GRID_BUFFER * (hi - lo)
+    cells = np.floor((pts - start) / cell).astype(np.int64)  # (K, B, H, axes)
     out = np.zeros(B)
     for b in range(B):
         total = 0.0
         for h in range(H):
-            p = pts[:, b, h]
-            cells = np.floor((p - p.min(axis=0)) / cell).astype(np.int64)
-            _, counts = np.unique(cells, axis=0, return_counts=True)
+            _, counts = np.unique(cells[:, b, h], axis=0, return_counts=True)
             prob = counts / K
             total += float(-(prob * np.log2(prob)).sum())
         out[b] = total / H

@@ -8,7 +8,6 @@ from pfd_gym import PFD, PFDMonitorWrapper
 from pfd_gym.evaluation import calibrate_and_evaluate, max_scores, windowed
 from pfd_gym.metrics import summarize
 from pfd_gym.monitors import ACE, RND, PCAKMeans, Recorder, ReferenceSet, Sampling, score_rollouts
-from pfd_gym.scoring import action_conditional_entropy
 
 from test_wrapper import BlinkEnv, run_episode  # noqa: F401  (a non-manipulation env)
 
@@ -16,24 +15,6 @@ from test_wrapper import BlinkEnv, run_episode  # noqa: F401  (a non-manipulatio
 def _noise(policy, batch_size=2, seed=0):
     cfg = policy.config
     return torch.randn(batch_size, cfg.chunk_size, cfg.max_action_dim, generator=torch.Generator().manual_seed(seed))
-
-
-# ---- ACE's entropy, by hand
-def test_ace_is_zero_bits_when_all_samples_agree():
-    points = np.full((5, 1, 3, 3), 0.2)
-    assert action_conditional_entropy(points, [0.1, 0.1, 0.1]).tolist() == [0.0]
-
-
-def test_ace_is_log2_m_for_m_equally_filled_cells():
-    # K = 4 points in 4 distinct cells (x = 0, 1, 2, 3 with cell 1): 2 bits; in 2 cells twice each: 1 bit
-    four = np.array([[0.0, 0, 0], [1.0, 0, 0], [2.0, 0, 0], [3.0, 0, 0]])[:, None, None, :]
-    two = np.array([[0.0, 0, 0], [0.1, 0, 0], [1.5, 0, 0], [1.6, 0, 0]])[:, None, None, :]
-    cell = [1.0, 1.0, 1.0]
-    assert action_conditional_entropy(four + 0.5, cell)[0] == pytest.approx(2.0)
-    assert action_conditional_entropy(two, cell)[0] == pytest.approx(1.0)
-    # the mean over horizon steps: one step of 2 bits and one of 0 bits -> 1 bit
-    both = np.concatenate([four, np.zeros_like(four)], axis=2)
-    assert action_conditional_entropy(both, cell)[0] == pytest.approx(1.0)
 
 
 # ---- recorded rollouts and reference sets

@@ -1,4 +1,37 @@
-"""ACE (action conditional entropy, FIPER): entropy of sampled end-effector positions."""
+"""ACE (action conditional entropy, FIPER): entropy of the K sampled chunks' binned points.
+
+The discretisation follows the two implementations the method comes from,
+read in their released code:
+
+- FIPER (Römer et al., NeurIPS 2025; github.com/utiasDSL/fiper,
+  ``evaluation/method_eval_classes/entropy_eval.py``, class ``ENTROPYEval``,
+  with ``configs/eval/entropy.yaml``: ``cellsize_factor: 0.03``,
+  ``single_cellsize: False``);
+- UQ-VLA (Römer et al., 2026; github.com/learnsyslab/uq_vla), whose ACE the
+  PFD paper uses: the same ``ENTROPYEval`` in
+  ``failure_detection/evaluation/method_eval_classes/entropy_eval.py`` and
+  ``failure_detection/configs/eval/entropy.yaml``, fed by
+  ``active_learning/src/lerobot/fiper_data_generator/fiper_rollout_scorer.py``.
+
+Both size the cell once, from the calibration (here: reference) set: per
+axis, ``cellsize_factor`` x (max - min) of the position components of every
+predicted action of every calibration rollout (all inferences, samples and
+horizon steps pooled; an axis that does not vary takes the largest range).
+At scoring time, per horizon step, the grid runs from that step's minimum
+over the sampled points minus 1% of their spread; the entropy (bits) of the
+cell counts is averaged over the horizon steps.  Neither integrates delta
+actions: UQ-VLA bins ``action_pred = ode_states[-1][..., :env_action_dim]``
+at ``action_mapping.position = [0, 1, 2]`` -- on LIBERO the predicted delta
+end-effector commands themselves, in the policy's normalised action space
+(which changes nothing: the rule is invariant to a per-axis affine map).
+
+pfd-gym first turned delta actions into end-effector positions by a running
+sum from the current hand position.  Those positions span the whole working
+area over a reference set while the K samples of one inference end within a
+few millimetres of each other, so a cell of 3% of the working area held all
+K = 5 of them: ACE was exactly 0 on 66.5% of the quick benchmark's
+inferences.  ``integrate=True`` keeps that reading for comparison.
+"""
 
 from __future__ import annotations
 
@@ -6,9 +39,10 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
+from sklearn.exceptions import NotFittedError
 from torch import nn
 
-from ..scoring import action_conditional_entropy
+from ..scoring import action_conditional_entropy, ace_cell_size
 from .sampling import Sampling
 
 
@@ -40,7 +74,9 @@ class DeltaPositions:
     The current position comes from the batch's state (``state_dims``);
     ``scale`` is the env's action scale (Meta-World moves the hand by
     action / 100 per step).  ``action_stats`` / ``state_stats`` (``mean``,
-    ``std``) undo the policy's MEAN_STD normalisation.
+    ``std``) undo the policy's MEAN_STD normalisation.  :meth:`commands`
+    gives the delta commands themselves, which is what FIPER's and UQ-VLA's
+    ACE bins.
     """
 
     def __init__(
@@ -59,24 +95,36 @@ class DeltaPositions:
         self.action_stats = action_stats
         self.state_stats = state_stats
 
+    def commands(self, chunks: torch.Tensor) -> torch.Tensor:
+        """The delta commands of dims ``dims``, unnormalised: (K, B, H, 3)."""
+        return _unnormalize(chunks[..., list(self.dims)], self.action_stats, self.dims)
+
     def __call__(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
         state = batch[self.state_key]
         state = state[:, -1] if state.ndim == 3 else state
         start = _unnormalize(state[:, list(self.state_dims)], self.state_stats, self.state_dims)
-        deltas = _unnormalize(chunks[..., list(self.dims)], self.action_stats, self.dims)
-        return start[None, :, None, :] + self.scale * torch.cumsum(deltas, dim=2)
+        return start[None, :, None, :] + self.scale * torch.cumsum(self.commands(chunks), dim=2)
 
     def describe(self) -> dict:
         return {"kind": "delta", "scale": self.scale, "dims": list(self.dims), "state_dims": list(self.state_dims)}
 
 
 class ACE(Sampling):
-    """ACE over K sampled chunks turned into end-effector positions.
+    """ACE over K sampled chunks, binned as FIPER and UQ-VLA bin them.
 
-    ``positions`` is ``"absolute"``, ``"delta"`` (needs ``scale``) or a
-    callable ``(chunks (K, B, H, d), batch) -> (K, B, H, 3)`` (e.g. forward
-    kinematics for joint actions).  ``fit(reference)`` sets the cell size per
-    axis to ``cell_fraction`` x the range of every reference-set prediction.
+    ``positions`` names the action space: ``"absolute"`` (Cartesian
+    targets), ``"delta"`` (delta commands; needs ``scale``) or a callable
+    ``(chunks (K, B, H, d), batch) -> (K, B, H, 3)`` (e.g. forward kinematics
+    for joint actions).  The binned points are the absolute targets, the
+    delta commands themselves (as UQ-VLA does; ``integrate=True``: the hand
+    positions their running sum reaches, pfd-gym's first reading, nearly
+    always 0 bits at K = 5) or the callable's output.
+
+    ``fit(reference)`` sets ``cell_size_`` per axis: ``cell_fraction`` x the
+    range of those points over every sampled prediction of the reference set
+    (an axis without range takes the largest one), and ``reference_range_``,
+    that range.  Neither exists before ``fit``; scoring before it raises
+    scikit-learn's ``NotFittedError``.
 
     Example:
         >>> ace = ACE(policy, num_samples=5, positions="delta", scale=0.01).fit(reference)  # doctest: +SKIP
@@ -94,6 +142,7 @@ class ACE(Sampling):
         seed: int = 0,
         mode: str = "batched",
         cell_fraction: float = 0.03,
+        integrate: bool = False,
         **position_kwargs,
     ):
         super().__init__(policy, num_samples=num_samples, seed=seed, mode=mode)
@@ -105,36 +154,64 @@ class ACE(Sampling):
             positions = DeltaPositions(**position_kwargs)
         elif not callable(positions):
             raise ValueError(f"positions must be 'absolute', 'delta' or a callable, got {positions!r}")
+        if integrate and not isinstance(positions, DeltaPositions):
+            raise ValueError("integrate=True applies to positions='delta' only (it bins the running sum of the deltas)")
+        if not cell_fraction > 0:
+            raise ValueError(f"cell_fraction must be > 0, got {cell_fraction}")
         self.positions = positions
         self.cell_fraction = float(cell_fraction)
-        self.cell_size_: np.ndarray | None = None
+        self.integrate = bool(integrate)
 
     def _params(self):
         describe = getattr(self.positions, "describe", None)
         positions = describe() if describe else getattr(self.positions, "__name__", type(self.positions).__name__)
-        return {**super()._params(), "positions": positions, "cell_fraction": self.cell_fraction,
-                "cell_size": None if self.cell_size_ is None else [float(c) for c in self.cell_size_]}
+        cell = getattr(self, "cell_size_", None)
+        return {"num_samples": self.num_samples, "seed": self.seed, "mode": self.mode, "positions": positions,
+                "cell_fraction": self.cell_fraction, "integrate": self.integrate,
+                "cell_size": None if cell is None else [float(c) for c in cell]}
+
+    def points(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
+        """The points ACE bins for K chunks (K, B, H, d): (K, B, H, 3)."""
+        if isinstance(self.positions, DeltaPositions) and not self.integrate:
+            return self.positions.commands(chunks)
+        return self.positions(chunks, batch)
 
     @torch.no_grad()
     def fit(self, reference) -> "ACE":
-        """Cell size from the positions of every sampled prediction on the reference set."""
-        lo, hi = None, None
-        for batch, noise in reference.batches():
-            self.reset(num_entries=1)
-            chunks = self.sample_chunks(batch, noise)
-            pts = self.positions(chunks, batch).reshape(-1, 3).double()
-            lo = pts.min(0).values if lo is None else torch.minimum(lo, pts.min(0).values)
-            hi = pts.max(0).values if hi is None else torch.maximum(hi, pts.max(0).values)
-        if lo is None:
+        """Cell size from the points of every sampled prediction on the reference set.
+
+        Each rollout is one episode, seeded as :func:`score_rollouts` seeds it,
+        so the samples are those that scoring the reference set would draw.
+        """
+        parts = []
+        for j, rollout in enumerate(reference.rollouts):
+            self.reset(seed=rollout.seed if rollout.seed is not None else j, num_entries=1)
+            for batch, noise in rollout.batches():  # recorded batches are prepared already
+                pts = self.points(self.sample_chunks(batch, noise), batch)
+                parts.append(pts.reshape(-1, pts.shape[-1]).double().cpu())
+        if not parts:
             raise ValueError("the reference set holds no inference")
-        size = self.cell_fraction * (hi - lo).numpy()
-        if not (size > 0).all():
-            raise ValueError(f"reference predictions do not vary along every axis (range {hi - lo}); cannot size the grid")
-        self.cell_size_ = size
+        pts = torch.cat(parts).numpy()
+        self.reference_range_ = pts.max(axis=0) - pts.min(axis=0)
+        self.cell_size_ = ace_cell_size(pts, self.cell_fraction)
+        fitted_on_policy = getattr(self, "_fitted_on_policy", None)
+        if fitted_on_policy is not None:  # the base class remembers which weights the state belongs to
+            fitted_on_policy()
         return self
 
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "cell_size_"):
+            raise NotFittedError(
+                "ACE is not fitted: call fit(reference) with successful in-distribution reference rollouts first "
+                "(pfd_gym.monitors.ReferenceSet)"
+            )
+
+    @torch.no_grad()
+    def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
+        self._check_fitted()  # before drawing K chunks for nothing
+        return super().predict_prepared(batch, noise)
+
     def score(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
-        if self.cell_size_ is None:
-            raise RuntimeError("ACE is not fitted: call fit(reference) with successful reference rollouts first")
-        ace = action_conditional_entropy(self.positions(chunks, batch), self.cell_size_)
+        self._check_fitted()
+        ace = action_conditional_entropy(self.points(chunks, batch), self.cell_size_)
         return torch.as_tensor(ace, dtype=torch.float32)
