@@ -60,3 +60,33 @@ def hook_count(module: torch.nn.Module) -> int:
     return sum(
         len(m._forward_hooks) + len(m._forward_pre_hooks) for m in module.modules()
     )
+
+
+def explicitly_perturbed_chunks(policy, pfd, batch, noise):
+    """Variant k's chunk from a copy of the policy whose target weights are W0 + dW_k, formed explicitly.
+
+    The factors are drawn here by the documented protocol (one CPU generator per (seed, episode); per
+    target in module order: A_raw (K-1, d_out, r), then B_raw (K-1, d_in, r), entries N(0, 1)) and
+    dW_k = sigma / sqrt(d_in) * A_raw[k-1] @ B_raw[k-1].T, independently of the monitor's factor tensors.
+    """
+    import copy
+    import math
+
+    from pfd_gym.perturb import episode_generator
+
+    generator = episode_generator(pfd.seed, pfd.episode)
+    deltas = {}
+    for name in pfd.target_names:
+        d_out, d_in = policy.get_submodule(name).weight.shape
+        r = min(pfd.rank, d_out, d_in)
+        A = torch.randn(pfd.num_variants - 1, d_out, r, generator=generator)
+        B = torch.randn(pfd.num_variants - 1, d_in, r, generator=generator)
+        deltas[name] = [pfd.sigma / math.sqrt(d_in) * A[k] @ B[k].T for k in range(pfd.num_variants - 1)]
+    chunks = [policy.predict_action_chunk(dict(batch), **({"noise": noise} if noise is not None else {}))]
+    for k in range(pfd.num_variants - 1):
+        variant = copy.deepcopy(policy)
+        with torch.no_grad():
+            for name, d in deltas.items():
+                variant.get_submodule(name).weight += d[k]
+        chunks.append(variant.predict_action_chunk(dict(batch), **({"noise": noise} if noise is not None else {})))
+    return torch.stack(chunks)

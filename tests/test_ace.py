@@ -118,7 +118,7 @@ def test_delta_actions_are_binned_as_commands_unless_integrate(smolvla):
     expected = start[:, None] + 0.01 * 3.0 * torch.arange(1, 4)[None]  # running sum of 3 per step
     torch.testing.assert_close(p[1, :, :, 0], expected)
     assert commands.integrate is False and integrated.integrate is True
-    assert commands._params()["integrate"] is False and integrated._params()["integrate"] is True
+    assert commands.settings()["integrate"] is False and integrated.settings()["integrate"] is True
 
 
 def test_ace_has_no_learned_state_before_fit_and_refuses_to_score(smolvla):
@@ -128,7 +128,7 @@ def test_ace_has_no_learned_state_before_fit_and_refuses_to_score(smolvla):
     assert not [k for k in vars(ace) if k.endswith("_") and not k.startswith("_")]
     with pytest.raises(NotFittedError, match="not fitted"):
         ace.predict(dict(batch))
-    assert ace._params()["cell_size"] is None
+    assert "cell_size_" not in ace.settings() and "cell_size" not in ace.settings()
 
 
 def test_ace_checks_its_arguments(smolvla):

@@ -72,17 +72,14 @@ def test_the_wrapper_default_is_the_factory_pfd(shipped):
     assert wrapper_monitor(shipped.policy, "sampling").name == "sampling"
 
 
-def test_ace_delta_positions_are_unnormalised_with_the_processor_statistics(shipped):
+def test_ace_delta_positions_take_the_processor_statistics(shipped):
     ace = make_monitor("ace", shipped.policy, preprocessor=shipped.preprocessor, postprocessor=shipped.postprocessor,
                        scale=METAWORLD_ACTION_SCALE)
-    stats = shipped.postprocessor.steps[-1]._tensor_stats["action"] if hasattr(
-        shipped.postprocessor.steps[-1], "_tensor_stats") else None
-    positions = ace.positions
-    assert positions.action_stats is not None and positions.state_stats is not None
-    if stats is not None:
-        assert positions.action_stats["std"] == pytest.approx(stats["std"].tolist())
+    step = next(s for s in shipped.postprocessor.steps if "action" in (getattr(s, "_tensor_stats", None) or {}))
+    assert ace.action_stats["std"] == pytest.approx(step._tensor_stats["action"]["std"].tolist())
+    assert ace.state_stats is not None and ace.settings()["action_stats"] == ace.action_stats
     with pytest.raises(ValueError, match="preprocessor and postprocessor"):
-        make_monitor("ace", shipped.policy, scale=METAWORLD_ACTION_SCALE)
+        make_monitor("ace", shipped.policy, scale=METAWORLD_ACTION_SCALE, integrate=True)
     with pytest.raises(ValueError, match="unknown monitor 'acee'.*pfd, sampling, ace"):
         make_monitor("acee", shipped.policy)
 

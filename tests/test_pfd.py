@@ -6,7 +6,7 @@ from pfd_gym.memory import allocated_bytes, cpu_allocator_available
 from pfd_gym.perturb import resolve_targets
 from pfd_gym.scoring import chunk_variance
 
-from conftest import assert_same_weights, hook_count, snapshot
+from conftest import assert_same_weights, explicitly_perturbed_chunks, hook_count, snapshot
 
 
 def _noise(policy, batch_size=2, seed=0):
@@ -184,36 +184,6 @@ def test_per_entry_episodes_match_single_stream_episodes(smolvla):
         pfd.predict(dict(batch), noise=noise)
 
 
-def _explicitly_perturbed_chunks(policy, pfd, batch, noise):
-    """Variant k's chunk from a copy of the policy whose target weights are W0 + dW_k, formed explicitly.
-
-    The factors are drawn here by the documented protocol (one CPU generator per (seed, episode); per
-    target in module order: A_raw (K-1, d_out, r), then B_raw (K-1, d_in, r), entries N(0, 1)) and
-    dW_k = sigma / sqrt(d_in) * A_raw[k-1] @ B_raw[k-1].T, independently of the monitor's factor tensors.
-    """
-    import copy
-    import math
-
-    from pfd_gym.perturb import episode_generator
-
-    generator = episode_generator(pfd.seed, pfd.episode)
-    deltas = {}
-    for name in pfd.target_names:
-        d_out, d_in = policy.get_submodule(name).weight.shape
-        r = min(pfd.rank, d_out, d_in)
-        A = torch.randn(pfd.num_variants - 1, d_out, r, generator=generator)
-        B = torch.randn(pfd.num_variants - 1, d_in, r, generator=generator)
-        deltas[name] = [pfd.sigma / math.sqrt(d_in) * A[k] @ B[k].T for k in range(pfd.num_variants - 1)]
-    chunks = [policy.predict_action_chunk(dict(batch), **({"noise": noise} if noise is not None else {}))]
-    for k in range(pfd.num_variants - 1):
-        variant = copy.deepcopy(policy)
-        with torch.no_grad():
-            for name, d in deltas.items():
-                variant.get_submodule(name).weight += d[k]
-        chunks.append(variant.predict_action_chunk(dict(batch), **({"noise": noise} if noise is not None else {})))
-    return torch.stack(chunks)
-
-
 @pytest.mark.parametrize("num_variants", [3, 5])
 @pytest.mark.parametrize("fixture", ["smolvla", "act"])
 @pytest.mark.parametrize("targets", ["auto", "explicit"])
@@ -228,7 +198,7 @@ def test_hooked_variants_equal_explicit_weight_perturbations(fixture, targets, n
         pfd = PFD(policy, sigma=sigma, num_variants=num_variants, targets=spec, seed=7, mode=mode)
         pfd.reset(seed=3)
         hooked = pfd.variant_chunks(dict(pfd.adapter.prepare(batch)), noise)
-        explicit = _explicitly_perturbed_chunks(policy, pfd, batch, noise)
+        explicit = explicitly_perturbed_chunks(policy, pfd, batch, noise)
         assert (hooked[1:] - hooked[0]).abs().max() > 1e-3  # the perturbation does something
         torch.testing.assert_close(hooked, explicit, rtol=1e-4, atol=1e-5)
 

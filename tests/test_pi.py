@@ -15,7 +15,7 @@ from pfd_gym import PFD
 from pfd_gym.monitors.sampling import Sampling
 from pfd_gym.policies.tiny_pi import make_tiny_pi_policy, make_tiny_pi_processors, tiny_pi_config
 
-from conftest import assert_same_weights, hook_count, snapshot
+from conftest import assert_same_weights, explicitly_perturbed_chunks, hook_count, snapshot
 
 KINDS = ["pi0", "pi05"]
 B = 2
@@ -224,3 +224,16 @@ def test_sampling_shares_the_prefix_too(pi):
     _, u_unshared = unshared.predict(dict(batch), noise=noise)
     assert rows == [B] and torch.equal(chunk, expected) and (u > 0).all()
     torch.testing.assert_close(u, u_unshared, rtol=1e-4, atol=1e-8)
+
+
+@pytest.mark.parametrize("targets", ["auto", "explicit"])
+def test_hooked_variants_equal_explicit_weight_perturbations(pi, targets):
+    """W0 + sigma / sqrt(d_in) * A_k @ B_k.T formed explicitly in a copy of the policy gives each variant's chunk."""
+    policy, batch, noise = pi
+    spec = "auto" if targets == "auto" else _expected_targets(policy)
+    pfd = PFD(policy, sigma=0.6, num_variants=3, targets=spec, seed=5)
+    pfd.reset(seed=2)
+    hooked = pfd.variant_chunks(dict(pfd.adapter.prepare(batch)), noise)
+    explicit = explicitly_perturbed_chunks(policy, pfd, batch, noise)
+    assert (hooked[1:] - hooked[0]).abs().max() > 1e-4
+    torch.testing.assert_close(hooked, explicit, rtol=1e-4, atol=1e-5)

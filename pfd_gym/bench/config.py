@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..calibration import min_calibration_rollouts
+from ..perturb.policy_types import DEFAULT_SIGMA_GRID, POLICY_TYPES
 
 #: seeds per task in each range (as pfd_gym.evaluate_success)
 SEEDS_PER_TASK = 1000
@@ -34,12 +35,6 @@ METHODS = ("pfd", "sampling", "ace", "pca_kmeans", "rnd")
 METHOD_LABELS = {"pfd": "PFD", "sampling": "Sampling", "ace": "ACE", "pca_kmeans": "PCA-KMeans", "rnd": "RND"}
 LABEL_RULES = ("env", "seed_parity")
 
-#: sigma grids of the in-distribution sweep, by lerobot policy type
-SIGMA_GRIDS: dict[str, tuple[float, ...]] = {
-    "smolvla": (0.02, 0.05, 0.1, 0.2, 0.5, 1.0),
-    "act": (0.01, 0.02, 0.05, 0.1, 0.2, 0.5),
-}
-DEFAULT_SIGMA_GRID = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 
 
 @dataclass
@@ -84,7 +79,7 @@ class BenchConfig:
     window: int = 5
     alpha: float = 0.05
     sigma: Any = "auto"  # "auto" (argmax of the in-distribution sweep) or a float, or {policy: float}
-    sigma_grid: dict[str, list[float]] | list[float] | None = None  # by policy type, or one for all; None: SIGMA_GRIDS
+    sigma_grid: dict[str, list[float]] | list[float] | None = None  # by policy type, or one for all; None: the policy type's (perturb.policy_types)
     sigma_sweep_policies: list[str] | None = None  # None: every policy
     sigma_sensitivity: bool = False  # also score the grid on the shifted sets (reported, never used to choose)
     k_ablation: list[int] = field(default_factory=lambda: [2, 3, 4, 5])
@@ -144,7 +139,8 @@ class BenchConfig:
         if isinstance(self.sigma_grid, list | tuple):
             return [float(s) for s in self.sigma_grid]
         grids = self.sigma_grid or {}
-        return list(grids.get(policy_type) or SIGMA_GRIDS.get(policy_type, DEFAULT_SIGMA_GRID))
+        known = POLICY_TYPES.get(policy_type)
+        return list(grids.get(policy_type) or (known.sigma_grid if known else DEFAULT_SIGMA_GRID))
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

@@ -25,7 +25,7 @@ class LoadedPolicy:
 
     @property
     def stochastic(self) -> bool:
-        from ..perturb.adapters import adapter_for
+        from ..perturb.policy_types import adapter_for
 
         return adapter_for(self.policy).stochastic
 
@@ -49,7 +49,7 @@ def load_policy(name: str) -> LoadedPolicy:
     """The policy ``name`` (cached per process), in eval mode on the CPU."""
     if name in _CACHE:
         return _CACHE[name]
-    from ..perturb.targets import policy_type
+    from ..perturb.policy_types import policy_type
 
     if name in TINY_RANDOM:
         policy, pre, post, training = _tiny(name)

@@ -494,7 +494,7 @@ class Bench:
 
     # ------------------------------------------------------------------ per policy
     def choose_sigma(self, run: PolicyRun) -> tuple[float, dict]:
-        from ..perturb.targets import PRESETS
+        from ..perturb.policy_types import POLICY_TYPES
 
         cfg = self.config
         setting = cfg.sigma_for(run.name)
@@ -502,7 +502,7 @@ class Bench:
         info: dict[str, Any] = {"setting": setting, "grid": [], "sweep": {},
                                 "set": {"failures": sum(not m.success for m in run.sets.get("none", [])),
                                         "successes": sum(m.success for m in run.sets.get("none", []))}}
-        preset = PRESETS[run.type].sigma if run.type in PRESETS else 0.1
+        preset = POLICY_TYPES[run.type].sigma if run.type in POLICY_TYPES else 0.1
         labels = self.sweep_labels(run) if sweep else None
         if sweep and labels is None:
             sweep = False

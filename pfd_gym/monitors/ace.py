@@ -39,7 +39,6 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
-from sklearn.exceptions import NotFittedError
 from torch import nn
 
 from ..scoring import action_conditional_entropy, ace_cell_size
@@ -143,38 +142,43 @@ class ACE(Sampling):
         mode: str = "batched",
         cell_fraction: float = 0.03,
         integrate: bool = False,
-        **position_kwargs,
+        scale: float | None = None,
+        dims: Sequence[int] = (0, 1, 2),
+        state_key: str = "observation.state",
+        state_dims: Sequence[int] = (0, 1, 2),
+        action_stats: dict | None = None,
+        state_stats: dict | None = None,
     ):
         super().__init__(policy, num_samples=num_samples, seed=seed, mode=mode)
         if positions == "absolute":
-            positions = AbsolutePositions(**position_kwargs)
+            self._positions = AbsolutePositions(dims, action_stats)
         elif positions == "delta":
-            if "scale" not in position_kwargs:
+            if scale is None:
                 raise ValueError("positions='delta' needs scale=<the env's action scale>, e.g. scale=0.01 for Meta-World")
-            positions = DeltaPositions(**position_kwargs)
-        elif not callable(positions):
+            self._positions = DeltaPositions(scale, dims, state_key, state_dims, action_stats, state_stats)
+        elif callable(positions):
+            self._positions = positions
+        else:
             raise ValueError(f"positions must be 'absolute', 'delta' or a callable, got {positions!r}")
-        if integrate and not isinstance(positions, DeltaPositions):
+        if integrate and positions != "delta":
             raise ValueError("integrate=True applies to positions='delta' only (it bins the running sum of the deltas)")
         if not cell_fraction > 0:
             raise ValueError(f"cell_fraction must be > 0, got {cell_fraction}")
         self.positions = positions
         self.cell_fraction = float(cell_fraction)
         self.integrate = bool(integrate)
-
-    def _params(self):
-        describe = getattr(self.positions, "describe", None)
-        positions = describe() if describe else getattr(self.positions, "__name__", type(self.positions).__name__)
-        cell = getattr(self, "cell_size_", None)
-        return {"num_samples": self.num_samples, "seed": self.seed, "mode": self.mode, "positions": positions,
-                "cell_fraction": self.cell_fraction, "integrate": self.integrate,
-                "cell_size": None if cell is None else [float(c) for c in cell]}
+        self.scale = None if scale is None else float(scale)
+        self.dims = tuple(dims)
+        self.state_key = state_key
+        self.state_dims = tuple(state_dims)
+        self.action_stats = action_stats
+        self.state_stats = state_stats
 
     def points(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
         """The points ACE bins for K chunks (K, B, H, d): (K, B, H, 3)."""
-        if isinstance(self.positions, DeltaPositions) and not self.integrate:
-            return self.positions.commands(chunks)
-        return self.positions(chunks, batch)
+        if isinstance(self._positions, DeltaPositions) and not self.integrate:
+            return self._positions.commands(chunks)
+        return self._positions(chunks, batch)
 
     @torch.no_grad()
     def fit(self, reference) -> "ACE":
@@ -194,24 +198,15 @@ class ACE(Sampling):
         pts = torch.cat(parts).numpy()
         self.reference_range_ = pts.max(axis=0) - pts.min(axis=0)
         self.cell_size_ = ace_cell_size(pts, self.cell_fraction)
-        fitted_on_policy = getattr(self, "_fitted_on_policy", None)
-        if fitted_on_policy is not None:  # the base class remembers which weights the state belongs to
-            fitted_on_policy()
+        self._fitted_on_policy()
         return self
-
-    def _check_fitted(self) -> None:
-        if not hasattr(self, "cell_size_"):
-            raise NotFittedError(
-                "ACE is not fitted: call fit(reference) with successful in-distribution reference rollouts first "
-                "(pfd_gym.monitors.ReferenceSet)"
-            )
 
     @torch.no_grad()
     def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
-        self._check_fitted()  # before drawing K chunks for nothing
+        self.check_is_fitted()  # before drawing K chunks for nothing
         return super().predict_prepared(batch, noise)
 
     def score(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
-        self._check_fitted()
+        self.check_is_fitted()
         ace = action_conditional_entropy(self.points(chunks, batch), self.cell_size_)
         return torch.as_tensor(ace, dtype=torch.float32)

@@ -12,8 +12,8 @@ from sklearn.exceptions import NotFittedError
 from sklearn.utils.validation import check_is_fitted
 from torch import nn
 
-from ..perturb.adapters import adapter_for, batch_size
-from ..perturb.targets import policy_type
+from ..perturb.adapters import batch_size
+from ..perturb.policy_types import adapter_for, policy_type
 
 
 _FINGERPRINTS: dict[int, tuple[tuple, str]] = {}

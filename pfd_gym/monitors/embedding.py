@@ -17,17 +17,9 @@ from sklearn.cluster import KMeans
 from sklearn.decomposition import PCA
 from torch import nn
 
-from ..perturb.targets import policy_type
+from ..perturb.policy_types import known_type, policy_type
 from .base import Monitor
 from .passes import capture_input
-
-EMBEDDING_MODULES = {
-    "smolvla": "model.action_out_proj",
-    "pi0": "model.action_out_proj",
-    "pi05": "model.action_out_proj",
-    "act": "model.action_head",
-}
-
 
 class EmbeddingMonitor(Monitor):
     """A monitor whose score is a function of e_t; subclasses fit and score embeddings."""
@@ -36,7 +28,8 @@ class EmbeddingMonitor(Monitor):
 
     def __init__(self, policy: nn.Module, embedding_module: str | None = None):
         super().__init__(policy)
-        name = embedding_module or EMBEDDING_MODULES.get(policy_type(policy))
+        info = known_type(policy)
+        name = embedding_module or (info.embedding_module if info else None)
         if name is None:
             raise ValueError(
                 f"no embedding preset for policy type {policy_type(policy)!r}; pass embedding_module=<name of the "

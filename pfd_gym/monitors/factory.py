@@ -87,9 +87,9 @@ def make_monitor(
     is K for any monitor that has one (PFD's variants, Sampling's and ACE's
     samples).  ACE with ``positions="delta"`` (its default here) takes the
     action and state statistics from the policy's ``preprocessor`` and
-    ``postprocessor`` to undo their normalisation, unless ``action_stats`` /
-    ``state_stats`` are given; without processors it is refused rather than
-    binning normalised deltas.
+    ``postprocessor`` when given, so that its settings say what it bins in;
+    with ``integrate=True`` (hand positions, whose binning the normalisation
+    changes) it is refused without them.
     """
     if name not in MONITORS:
         raise ValueError(f"unknown monitor {name!r}; choose from {', '.join(MONITORS)}")
@@ -97,15 +97,16 @@ def make_monitor(
         if name not in _K_PARAM:
             raise ValueError(f"monitor {name!r} has no K (num_variants); it scores one pass per inference")
         params[_K_PARAM[name]] = int(num_variants)
-    if name == "ace" and params.setdefault("positions", "delta") == "delta":
-        if "action_stats" not in params or "state_stats" not in params:
-            if preprocessor is None or postprocessor is None:
-                raise ValueError(
-                    "ACE with delta positions needs the policy's preprocessor and postprocessor (their statistics "
-                    "undo the action and state normalisation): make_monitor('ace', policy, preprocessor=..., "
-                    "postprocessor=..., scale=...), or pass action_stats= and state_stats="
-                )
+    if name == "ace" and params.setdefault("positions", "delta") != "absolute" and not callable(params["positions"]):
+        if preprocessor is not None and postprocessor is not None:
             stats = normalizer_stats(preprocessor, postprocessor)
             params.setdefault("action_stats", stats["action"])
             params.setdefault("state_stats", stats["observation.state"])
+        elif params.get("integrate") and ("action_stats" not in params or "state_stats" not in params):
+            # Binning the commands is invariant to the normalisation; summing them from the hand's position is not.
+            raise ValueError(
+                "ACE with integrate=True needs the policy's preprocessor and postprocessor (their statistics undo "
+                "the action and state normalisation): make_monitor('ace', policy, preprocessor=..., "
+                "postprocessor=..., scale=..., integrate=True), or pass action_stats= and state_stats="
+            )
     return MONITORS[name](policy, **params)

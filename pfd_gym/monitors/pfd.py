@@ -1,4 +1,4 @@
-"""PFD: perturbation-based failure detection (DESIGN.md section 2)."""
+"""PFD: perturbation-based failure detection (docs/method.md)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,8 @@ import torch
 from torch import nn
 
 from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed
-from ..perturb.targets import PRESETS, policy_type, resolve_targets
+from ..perturb.policy_types import known_type
+from ..perturb.targets import resolve_targets
 from ..scoring import chunk_variance
 from .base import Monitor
 from .passes import Pass, repeat_noise, run_passes
@@ -73,7 +74,7 @@ class PFD(Monitor):
             raise ValueError(f"rank must be >= 1, got {rank}")
         if mode not in MODES:
             raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        preset = PRESETS.get(policy_type(policy))
+        preset = known_type(policy)
         if sigma is None:
             if preset is None:
                 raise ValueError("sigma is required for a policy without a preset")

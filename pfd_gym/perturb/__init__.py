@@ -1,20 +1,21 @@
 """Low-rank perturbation of a torch module tree: targets, factors, hooks, policy adapters."""
 
-from .adapters import PolicyAdapter, adapter_for
+from .adapters import PolicyAdapter
 from .lowrank import LowRankFactors, episode_generator, perturbed, sample_factors
-from .targets import PRESETS, TargetPreset, linear_names, policy_type, preset_for, resolve_targets
+from .policy_types import POLICY_TYPES, PolicyType, adapter_for, known_type, policy_type
+from .targets import linear_names, resolve_targets
 
 __all__ = [
-    "PRESETS",
+    "POLICY_TYPES",
     "LowRankFactors",
     "PolicyAdapter",
-    "TargetPreset",
+    "PolicyType",
     "adapter_for",
     "episode_generator",
     "linear_names",
     "perturbed",
     "policy_type",
-    "preset_for",
+    "known_type",
     "resolve_targets",
     "sample_factors",
 ]

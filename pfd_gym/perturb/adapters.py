@@ -15,7 +15,6 @@ from contextlib import contextmanager, nullcontext
 import torch
 from torch import nn
 
-from .targets import policy_type
 
 
 def batch_size(batch: dict) -> int:
@@ -203,10 +202,3 @@ class PiAdapter(PolicyAdapter):
                     setattr(obj, name, own)
                 else:
                     vars(obj).pop(name, None)
-
-
-_ADAPTERS = {"smolvla": SmolVLAAdapter, "pi0": PiAdapter, "pi05": PiAdapter}
-
-
-def adapter_for(policy: nn.Module) -> PolicyAdapter:
-    return _ADAPTERS.get(policy_type(policy), PolicyAdapter)(policy)

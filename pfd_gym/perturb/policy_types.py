@@ -1,0 +1,95 @@
+"""What pfd-gym knows about each lerobot policy type, in one table (as peft keeps its target-module mapping).
+
+For every type: where PFD perturbs (a glob over module names, the first layer
+left out), the default sigma and the benchmark's sigma grid, how its layers
+lay out a batch, how a monitor calls it (the adapter) and which module's input
+is the action-token embedding of the embedding baselines.  A policy type that
+is not here still works with explicit ``targets=[...]``, ``sigma=`` and
+``embedding_module=``.
+"""
+
+from __future__ import annotations
+
+import fnmatch
+from dataclasses import dataclass
+
+from torch import nn
+
+from .adapters import PiAdapter, PolicyAdapter, SmolVLAAdapter
+
+
+@dataclass(frozen=True)
+class PolicyType:
+    """One lerobot policy family."""
+
+    targets: str  # glob over module names: PFD's preset targets
+    sigma: float  # default perturbation scale
+    sigma_grid: tuple[float, ...]  # the benchmark's sweep
+    embedding_module: str | None  # its input is e_t (B, H, D) for PCA-KMeans and RND
+    adapter: type[PolicyAdapter] = PolicyAdapter
+    skip_first: bool = True  # leave the target with the lowest layer index unperturbed
+    # (glob over module names, batch axis) for layers whose inputs do not put the batch on axis 0;
+    # it holds for any target of the policy, preset or not
+    layouts: tuple[tuple[str, int], ...] = ()
+
+    def batch_dim(self, name: str) -> int:
+        """The batch (and variant) axis of module ``name``'s input and output."""
+        for pattern, dim in self.layouts:
+            if fnmatch.fnmatchcase(name, pattern):
+                return dim
+        return 0
+
+
+_PI_TARGETS = "model.paligemma_with_expert.paligemma.model.language_model.layers.*.mlp.down_proj"
+#: the sweep of a policy type without one of its own
+DEFAULT_SIGMA_GRID = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
+
+POLICY_TYPES: dict[str, PolicyType] = {
+    "smolvla": PolicyType(
+        targets="model.vlm_with_expert.vlm.model.text_model.layers.*.mlp.down_proj",
+        sigma=0.1,
+        sigma_grid=DEFAULT_SIGMA_GRID,
+        embedding_module="model.action_out_proj",
+        adapter=SmolVLAAdapter,
+    ),
+    "pi0": PolicyType(_PI_TARGETS, sigma=0.6, sigma_grid=DEFAULT_SIGMA_GRID,
+                      embedding_module="model.action_out_proj", adapter=PiAdapter),
+    "pi05": PolicyType(_PI_TARGETS, sigma=0.6, sigma_grid=DEFAULT_SIGMA_GRID,
+                       embedding_module="model.action_out_proj", adapter=PiAdapter),
+    # ACT's transformers (encoder, decoder, VAE encoder) are sequence-first: (S, B, D) inside their layers.
+    "act": PolicyType(
+        targets="model.encoder.layers.*.linear2",
+        sigma=0.05,
+        sigma_grid=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5),
+        embedding_module="model.action_head",
+        layouts=(("model.encoder.*", 1), ("model.decoder.*", 1), ("model.vae_encoder.*", 1)),
+    ),
+}
+
+def policy_type(policy: nn.Module) -> str | None:
+    """The lerobot policy type (``config.type`` or the class's ``name``), if any."""
+    config = getattr(policy, "config", None)
+    kind = getattr(config, "type", None) or getattr(policy, "name", None)
+    return kind if isinstance(kind, str) else None
+
+
+def known_type(policy: nn.Module) -> PolicyType | None:
+    """The table's entry for ``policy``'s type, or ``None``."""
+    return POLICY_TYPES.get(policy_type(policy))
+
+
+def require_known_type(policy: nn.Module) -> PolicyType:
+    info = known_type(policy)
+    if info is None:
+        raise ValueError(
+            f"no target preset for policy type {policy_type(policy)!r} ({type(policy).__name__}); presets exist "
+            f"for {sorted(POLICY_TYPES)}. Pass targets=[glob patterns over module names] instead, e.g. "
+            f"targets=['model.encoder.layers.*.mlp.fc2']"
+        )
+    return info
+
+
+def adapter_for(policy: nn.Module) -> PolicyAdapter:
+    """How a monitor calls ``policy`` (the generic adapter for a type not in the table)."""
+    info = known_type(policy)
+    return (info.adapter if info else PolicyAdapter)(policy)
