@@ -5,9 +5,8 @@ import pytest
 import torch
 
 from pfd_gym import PFD, PFDMonitorWrapper
-from pfd_gym.evaluation import calibrate_and_evaluate, max_scores, windowed
-from pfd_gym.metrics import summarize
-from pfd_gym.monitors import ACE, RND, PCAKMeans, Recorder, ReferenceSet, Sampling, score_rollouts
+from pfd_gym.evaluation import calibrate_and_evaluate
+from pfd_gym.monitors import ACE, MONITORS, RND, PCAKMeans, Recorder, ReferenceSet, Sampling, make_monitor, score_rollouts
 
 from test_wrapper import BlinkEnv, run_episode  # noqa: F401  (a non-manipulation env)
 
@@ -63,13 +62,22 @@ def test_score_rollouts_in_batches_equals_one_by_one(smolvla, reference):
 
 
 # ---- Sampling
-def test_sampling_is_zero_for_identical_noise_and_positive_otherwise(smolvla):
+def test_sampling_samples_are_the_policy_under_documented_noise_and_u_is_their_variance(smolvla):
+    """Sample 0 on z0; sample k on the k-th draw of the episode's private generator; u by hand."""
+    from pfd_gym.perturb import episode_generator
+
     policy, batch = smolvla
     noise = _noise(policy)
-    sampling = Sampling(policy, num_samples=4, mode="sequential")
-    sampling.extra_noise = lambda z0: z0[None].repeat(3, 1, 1, 1)
-    assert torch.equal(sampling.predict(dict(batch), noise=noise)[1], torch.zeros(2))
-    _, u = Sampling(policy, num_samples=4).predict(dict(batch), noise=noise)
+    sampling = Sampling(policy, num_samples=3, seed=4, mode="sequential")
+    sampling.reset(seed=9)
+    _, u = sampling.predict(dict(batch), noise=noise)
+    g = episode_generator(4, 9)
+    extra = torch.stack([torch.randn((2, *noise.shape[1:]), generator=g) for _ in range(2)], dim=1)  # per entry
+    chunks = [policy.predict_action_chunk(dict(batch), noise=noise)]
+    chunks += [policy.predict_action_chunk(dict(batch), noise=extra[k]) for k in range(2)]
+    c = torch.stack(chunks).double()
+    by_hand = ((c - c.mean(0)) ** 2).sum(0).div(3).mean(dim=(-2, -1))  # population variance over K
+    torch.testing.assert_close(u.double(), by_hand, rtol=1e-5, atol=1e-9)
     assert (u > 0).all()
 
 
@@ -114,55 +122,92 @@ def test_rnd_error_is_lower_on_its_training_embeddings():
     assert rnd.score_embeddings(train).mean() < 0.5 * rnd.score_embeddings(shifted).mean()
 
 
-def test_embedding_monitors_fit_on_a_reference_set(smolvla, reference):
-    policy, batch = smolvla
-    for monitor in (PCAKMeans(policy, n_components=3, n_clusters=2), RND(policy, epochs=5)):
-        monitor.fit(reference)
-        _, u = monitor.predict(dict(batch), noise=_noise(policy))
-        assert u.shape == (2,) and torch.isfinite(u).all()
+# ---- every monitor: one battery, one test id per monitor
+MONITOR_NAMES = list(MONITORS)
+SMALL = {"pfd": {"sigma": 0.5}, "sampling": {}, "ace": {"scale": 0.01},
+         "pca_kmeans": {"n_components": 3, "n_clusters": 2}, "rnd": {"epochs": 2}}
 
 
-# ---- every monitor: executed chunk unchanged, same downstream functions, the wrapper's prefix
-def _monitors(policy, reference):
-    return [
-        PFD(policy, sigma=0.5),
-        Sampling(policy, num_samples=5),
-        ACE(policy, num_samples=5).fit(reference),
-        PCAKMeans(policy, n_components=3, n_clusters=2).fit(reference),
-        RND(policy, epochs=2).fit(reference),
-    ]
+@pytest.fixture(params=MONITOR_NAMES)
+def monitor(request, smolvla, reference):
+    """Each monitor, built by the project's factory and fitted where it needs a reference set."""
+    policy, _ = smolvla
+    m = make_monitor(request.param, policy, **SMALL[request.param])
+    return m.fit(reference) if m.requires_reference else m
 
 
-def test_every_monitor_executes_the_unmonitored_chunk(smolvla, reference):
+def test_every_monitor_executes_the_unmonitored_chunk(smolvla, monitor):
     policy, batch = smolvla
     noise = _noise(policy)
     expected = policy.predict_action_chunk(dict(batch), noise=noise)
-    for monitor in _monitors(policy, reference):
-        chunk, u = monitor.predict(dict(batch), noise=noise)
-        assert torch.equal(chunk, expected), monitor.name
-        assert u.shape == (2,) and torch.isfinite(u).all(), monitor.name
+    chunk, u = monitor.predict(dict(batch), noise=noise)
+    assert torch.equal(chunk, expected)
+    assert u.shape == (2,) and torch.isfinite(u).all()
 
 
-def test_every_monitor_goes_through_the_same_window_threshold_and_metrics(smolvla, reference):
-    policy, _ = smolvla
-    for monitor in _monitors(policy, reference):
-        raw = score_rollouts(monitor, reference.rollouts)
-        cal = raw * 10  # 20 calibration rollouts (enough for alpha = 0.05)
-        out = calibrate_and_evaluate(cal, raw, [False, True], alpha=0.05, window=5)
-        # N = 20 -> k = ceil(21 * 0.95) = 20: the largest calibration U_max
-        threshold = float(np.sort(max_scores(windowed(cal, 5)))[19])
-        np.testing.assert_equal(out, summarize(windowed(raw, 5), [False, True], threshold))
+def test_every_monitor_leaves_weights_hooks_and_methods_alone_also_after_an_exception(smolvla, monitor):
+    from conftest import assert_same_weights, hook_count, snapshot
+
+    policy, batch = smolvla
+    before, hooks, methods = snapshot(policy), hook_count(policy), set(vars(policy)) | set(vars(policy.model))
+    monitor.predict(dict(batch), noise=_noise(policy))
+
+    def explode(*args, **kwargs):
+        raise RuntimeError("boom inside the policy")
+
+    handle = policy.model.action_out_proj.register_forward_hook(explode)
+    try:
+        with pytest.raises(RuntimeError, match="boom"):
+            monitor.predict(dict(batch), noise=_noise(policy))
+    finally:
+        handle.remove()
+    assert_same_weights(policy, before)
+    assert hook_count(policy) == hooks and set(vars(policy)) | set(vars(policy.model)) == methods
 
 
-def test_the_wrapper_takes_any_monitor_with_its_prefix(smolvla, reference):
+def test_every_monitor_is_reproducible_under_its_seed(smolvla, reference, monitor):
+    a = score_rollouts(monitor, reference.rollouts)
+    b = score_rollouts(monitor, reference.rollouts)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b))
+
+
+def _by_hand(cal_raw, eval_raw, failed, window=5, alpha=0.05):
+    """Window, conformal threshold and metrics of docs/method.md written out with loops."""
+    def u_max(u):
+        return max(sum(u[max(0, t - window + 1) : t + 1]) / window for t in range(len(u)))
+
+    cal = sorted(u_max(list(u)) for u in cal_raw)
+    k = math.ceil((len(cal) + 1) * (1 - alpha))
+    threshold = cal[k - 1]
+    scores = [u_max(list(u)) for u in eval_raw]
+    pos = [s for s, f in zip(scores, failed) if f]
+    neg = [s for s, f in zip(scores, failed) if not f]
+    auroc = sum((p > n) + 0.5 * (p == n) for p in pos for n in neg) / (len(pos) * len(neg))
+    tpr = sum(s > threshold for s in pos) / len(pos)
+    tnr = sum(s <= threshold for s in neg) / len(neg)
+    return {"threshold": threshold, "auroc": auroc, "tpr": tpr, "tnr": tnr, "balanced_accuracy": (tpr + tnr) / 2}
+
+
+def test_every_monitor_goes_through_the_same_window_threshold_and_metrics(smolvla, reference, monitor):
+    raw = score_rollouts(monitor, reference.rollouts)
+    rng = np.random.default_rng(0)
+    cal = [r * s for s in rng.uniform(0.5, 1.5, size=10) for r in raw]  # 20 calibration traces
+    evaluation = [raw[0], raw[1], raw[0] * 3, raw[1] * 0.2]
+    failed = [False, True, True, False]
+    out = calibrate_and_evaluate(cal, evaluation, failed, alpha=0.05, window=5)
+    expected = _by_hand(cal, evaluation, failed)
+    for key, value in expected.items():
+        assert out[key] == pytest.approx(value, rel=1e-9, abs=1e-12), key
+
+
+def test_the_wrapper_takes_any_monitor_with_its_prefix(smolvla, monitor):
     policy, _ = smolvla
     from pfd_gym.policies import make_processors
 
     pre, _ = make_processors(policy.config)
-    for monitor in _monitors(policy, reference):
-        env = PFDMonitorWrapper(BlinkEnv(length=3), policy, monitor, threshold=1e9)
-        infos, _, _ = run_episode(env, policy, pre)
-        p = monitor.name
-        assert {f"{p}_score", f"{p}_raw_score", f"{p}_alarm", f"{p}_inference"} <= set(infos[-1])
-        assert f"{p}_episode" in infos[-1] and math.isfinite(infos[-1][f"{p}_score"])
-        env.close()
+    env = PFDMonitorWrapper(BlinkEnv(length=3), policy, monitor, threshold=1e9)
+    infos, _, _ = run_episode(env, policy, pre)
+    p = monitor.name
+    assert {f"{p}_score", f"{p}_raw_score", f"{p}_alarm", f"{p}_inference"} <= set(infos[-1])
+    assert f"{p}_episode" in infos[-1] and math.isfinite(infos[-1][f"{p}_score"])
+    env.close()
