@@ -17,6 +17,12 @@ def chunk_variance(chunks: ArrayLike) -> ArrayLike:
     ``chunks`` has shape (K, B, H, d): K variants (or samples), B batch
     entries, horizon H, action dimension d.  Returns u of shape (B,): the
     population variance over K (divide by K), averaged over H and d.
+
+    Example: two variants that disagree by 2 on one of two action dims:
+        >>> import numpy as np
+        >>> chunks = np.zeros((2, 1, 1, 2)); chunks[1, 0, 0, 0] = 2.0
+        >>> chunk_variance(chunks)  # Var_k = 1 on that dim, 0 on the other
+        array([0.5])
     """
     if chunks.ndim != 4:
         raise ValueError(
@@ -32,6 +38,10 @@ def sliding_window(u: ArrayLike, window: int = 5) -> ArrayLike:
 
     The start is zero-padded: U_t divides by ``window`` even when fewer than
     ``window`` raw scores exist yet.
+
+    Example:
+        >>> sliding_window(np.array([1.0, 1.0, 1.0, 4.0]), window=2)
+        array([0.5, 1. , 1. , 2.5])
     """
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")

@@ -125,9 +125,13 @@ class ACE(Sampling):
     that range.  Neither exists before ``fit``; scoring before it raises
     scikit-learn's ``NotFittedError``.
 
-    Example:
-        >>> ace = ACE(policy, num_samples=5, positions="delta", scale=0.01).fit(reference)  # doctest: +SKIP
-        >>> chunk, u = ace.predict(batch)  # doctest: +SKIP
+    Example (``policy`` and ``batch`` as for :class:`~pfd_gym.PFD`;
+    ``reference``: a :class:`~pfd_gym.monitors.ReferenceSet` of successful
+    in-distribution rollouts):
+        >>> ace = ACE(policy, num_samples=5, positions="delta", scale=0.01).fit(reference)
+        >>> chunk, u = ace.predict(batch)
+        >>> 0 <= float(u[0]) <= 2.33  # bits; at most log2(5) when the 5 samples fall in 5 cells
+        True
     """
 
     name = "ace"

@@ -73,7 +73,16 @@ class EmbeddingMonitor(Monitor):
 
 
 class PCAKMeans(EmbeddingMonitor):
-    """Distance of e_t to the nearest KMeans centroid in a PCA space of the reference embeddings."""
+    """Distance of e_t to the nearest KMeans centroid in a PCA space of the reference embeddings.
+
+    Example (``policy``, ``batch`` and ``reference`` as for :class:`~pfd_gym.monitors.ACE`):
+        >>> monitor = PCAKMeans(policy, n_components=2, n_clusters=2).fit(reference)
+        >>> sorted(k for k in vars(monitor) if k.endswith("_") and not k.startswith("_"))
+        ['kmeans_', 'pca_', 'policy_weights_']
+        >>> chunk, u = monitor.predict(batch)
+        >>> bool(u[0] >= 0)
+        True
+    """
 
     name = "pca_kmeans"
 

@@ -90,6 +90,12 @@ def make_monitor(
     ``postprocessor`` when given, so that its settings say what it bins in;
     with ``integrate=True`` (hand positions, whose binning the normalisation
     changes) it is refused without them.
+
+    Example (``policy`` as for :class:`~pfd_gym.PFD`):
+        >>> make_monitor("sampling", policy, num_variants=3)
+        Sampling(SmolVLAPolicy, mode='batched', num_samples=3, seed=0)
+        >>> make_monitor("pfd", policy, sigma=0.2).settings()["sigma"]
+        0.2
     """
     if name not in MONITORS:
         raise ValueError(f"unknown monitor {name!r}; choose from {', '.join(MONITORS)}")

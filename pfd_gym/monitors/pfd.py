@@ -46,10 +46,17 @@ class PFD(Monitor):
             transformers, else 0).  Every call checks that the axis holds the
             pass's rows and raises otherwise.
 
-    Example:
-        >>> pfd = PFD(policy, sigma=0.1, num_variants=5, seed=0)  # doctest: +SKIP
-        >>> pfd.reset()                                             # doctest: +SKIP
-        >>> chunk, u = pfd.predict(batch)                           # doctest: +SKIP
+    Example (``policy``: a lerobot SmolVLA; ``batch``: its pre-processed
+    observation of one env):
+        >>> import torch
+        >>> pfd = PFD(policy, sigma=0.1, num_variants=5, seed=0)
+        >>> pfd.reset(seed=0)
+        >>> noise = torch.randn(1, policy.config.chunk_size, policy.config.max_action_dim)
+        >>> chunk, u = pfd.predict(batch, noise=noise)
+        >>> torch.equal(chunk, policy.predict_action_chunk(batch, noise=noise))  # what the robot executes
+        True
+        >>> u.shape, bool(u[0] > 0)
+        (torch.Size([1]), True)
     """
 
     name = "pfd"

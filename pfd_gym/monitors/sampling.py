@@ -22,9 +22,11 @@ class Sampling(Monitor):
     leaves the global random stream -- and every later action -- as it was.
     Meaningless for a deterministic policy, which is refused.
 
-    Example:
-        >>> sampling = Sampling(policy, num_samples=5, seed=0)  # doctest: +SKIP
-        >>> chunk, u = sampling.predict(batch)                  # doctest: +SKIP
+    Example (``policy`` and ``batch`` as for :class:`~pfd_gym.PFD`):
+        >>> sampling = Sampling(policy, num_samples=5, seed=0)
+        >>> chunk, u = sampling.predict(batch)
+        >>> chunk.shape[0], u.shape
+        (1, torch.Size([1]))
     """
 
     name = "sampling"

@@ -48,14 +48,22 @@ class PFDMonitorWrapper(gym.Wrapper):
         terminate_on_alarm: end the episode (``terminated=True``) on the first alarm.
         window: T_w, the number of inferences U_t averages over.
 
-    Example:
+    Example (``policy`` and its ``preprocessor``: a lerobot SmolVLA and its
+    pre-processor, e.g. ``pfd_gym.policies.load_reference_policy("smolvla_mw4")``):
         >>> import gymnasium as gym
+        >>> import pfd_gym.envs
         >>> from pfd_gym import PFDMonitorWrapper
-        >>> env = PFDMonitorWrapper(gym.make("pfd_gym/MetaWorld-v0"), policy, threshold=0.02)  # doctest: +SKIP
-        >>> obs, info = env.reset(seed=0)  # doctest: +SKIP
-        >>> action = policy.select_action(to_batch(obs))  # doctest: +SKIP
-        >>> obs, reward, terminated, truncated, info = env.step(action)  # doctest: +SKIP
-        >>> info["pfd_score"], info["pfd_alarm"]  # doctest: +SKIP
+        >>> from pfd_gym.policies import to_policy_batch
+        >>> env = gym.make("pfd_gym/MetaWorld-v0", task="drawer-open-v3", max_episode_steps=10)
+        >>> env = PFDMonitorWrapper(env, policy, threshold=0.02)
+        >>> obs, info = env.reset(seed=0)
+        >>> policy.reset()  # a new episode for the policy's action queue
+        >>> batch = to_policy_batch({k: v[None] for k, v in obs.items()}, preprocessor, info["task"])
+        >>> action = policy.select_action(batch)
+        >>> obs, reward, terminated, truncated, info = env.step(action[0].numpy())
+        >>> info["pfd_inference"], info["pfd_score"] > 0, info["pfd_threshold"]
+        (1, True, 0.02)
+        >>> env.close()
     """
 
     def __init__(

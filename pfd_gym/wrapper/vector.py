@@ -36,13 +36,20 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
     ``NEXT_STEP`` the vector env itself decides which sub-env to reset, so an
     episode ended by the wrapper would not be reset.
 
-    Example:
-        >>> envs = gym.make_vec("pfd_gym/MetaWorld-v0", num_envs=2)  # doctest: +SKIP
-        >>> envs = PFDMonitorVectorWrapper(envs, policy, threshold=0.02)  # doctest: +SKIP
-        >>> obs, info = envs.reset(seed=0)  # doctest: +SKIP
-        >>> obs, reward, terminated, truncated, info = envs.step(policy.select_action(to_batch(obs)))  # doctest: +SKIP
-        >>> info["pfd_score"]  # doctest: +SKIP
-        array([0.0012, 0.0031])
+    Example (``policy`` and ``preprocessor`` as for :class:`PFDMonitorWrapper`):
+        >>> import gymnasium as gym
+        >>> import pfd_gym.envs
+        >>> from pfd_gym import PFDMonitorVectorWrapper
+        >>> from pfd_gym.policies import to_policy_batch
+        >>> envs = gym.make_vec("pfd_gym/MetaWorld-v0", num_envs=2, task="drawer-open-v3", max_episode_steps=10)
+        >>> envs = PFDMonitorVectorWrapper(envs, policy, threshold=0.02)
+        >>> obs, info = envs.reset(seed=0)
+        >>> policy.reset()  # a new episode for the policy's action queue
+        >>> batch = to_policy_batch(obs, preprocessor, list(info["task"]))
+        >>> obs, reward, terminated, truncated, info = envs.step(policy.select_action(batch).numpy())
+        >>> info["pfd_score"].shape, info["pfd_inference"].tolist()
+        ((2,), [1, 1])
+        >>> envs.close()
     """
 
     def __init__(
