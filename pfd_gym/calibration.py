@@ -1,4 +1,4 @@
-"""Split conformal threshold (DESIGN.md section 2, item 8) and the calibration record."""
+"""Split conformal threshold (docs/method.md, item 8) and the calibration record."""
 
 from __future__ import annotations
 
@@ -60,9 +60,10 @@ def settings_for(monitor, window: int) -> dict[str, Any]:
 class CalibrationRecord:
     """A threshold together with what it was calibrated for; saved as JSON.
 
-    ``monitor`` is the monitor's ``settings()`` (its name included) and
-    ``policy`` describes the policy (type, checkpoint).  ``check`` refuses a
-    monitor whose calibration-relevant settings differ.
+    ``monitor`` is the monitor's ``settings()`` (its name included, and the
+    fingerprint of the policy's weights) and ``policy`` describes the policy
+    (type, checkpoint).  ``check`` refuses a monitor whose calibration-relevant
+    settings differ, and a policy with other weights.
     """
 
     threshold: float
@@ -112,6 +113,13 @@ class CalibrationRecord:
         exempt.add("calibration_exempt")
         keys = (set(current) | set(self.monitor)) - exempt
         diff = {k: (self.monitor.get(k), current.get(k)) for k in sorted(keys) if self.monitor.get(k) != current.get(k)}
+        if "weights" in diff:
+            calibrated, now = diff["weights"]
+            raise ValueError(
+                f"calibration record was made for a policy with other weights (fingerprint {calibrated}, this "
+                f"policy {now}): a threshold belongs to one checkpoint. Recalibrate on successful in-distribution "
+                f"rollouts of this policy"
+            )
         if diff:
             lines = ", ".join(f"{k}: calibrated {a!r}, now {b!r}" for k, (a, b) in diff.items())
             raise ValueError(

@@ -1,4 +1,4 @@
-"""One path from raw scores to metrics, shared by every monitor (DESIGN.md section 2, items 6-9)."""
+"""One path from raw scores to metrics, shared by every monitor (docs/method.md, items 6-9)."""
 
 from __future__ import annotations
 

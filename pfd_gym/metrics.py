@@ -1,4 +1,4 @@
-"""Failure-detection metrics over evaluation rollouts (DESIGN.md section 2, item 9).
+"""Failure-detection metrics over evaluation rollouts (docs/method.md, item 9).
 
 Failures are the positive class.  ``rollout_scores`` are U_max per rollout,
 ``score_traces`` the per-inference U_t of each rollout.

@@ -1,4 +1,4 @@
-"""Raw and windowed uncertainty scores (DESIGN.md section 2, items 5-7).
+"""Raw and windowed uncertainty scores (docs/method.md, items 5-7).
 
 Every function takes numpy arrays or torch tensors and returns the same kind.
 """

@@ -55,7 +55,7 @@ def _language_model(policy):
 
 
 def _expected_targets(policy):
-    """DESIGN.md section 2 item 2: every language-model layer's down_proj but the first."""
+    """docs/method.md item 2: every language-model layer's down_proj but the first."""
     return [f"{LM}.layers.{i}.mlp.down_proj" for i in range(1, len(_language_model(policy).layers))]
 
 
