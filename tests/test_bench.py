@@ -14,14 +14,15 @@ import pytest
 import torch
 
 from pfd_gym.bench import QUICK, BenchConfig, run_benchmark
-from pfd_gym.bench.config import EVAL_SEED_BASE, ID_SEED_BASE, SEEDS_PER_TASK, STRENGTHS
+from pfd_gym.bench.config import STRENGTHS, eval_seed, id_seed
 from pfd_gym.bench.jobs import load_shard
 from pfd_gym.bench.report import PAPER, main_table
-from pfd_gym.bench.runner import Bench
+from pfd_gym.bench.protocol import Bench
 from pfd_gym.calibration import conformal_threshold
 from pfd_gym.evaluation import max_scores, windowed
 from pfd_gym.metrics import auroc, balanced_accuracy, detection_time, summarize
 from pfd_gym.monitors import MONITORS, score_rollouts
+from pfd_gym.seeds import BENCH_EVAL_SEED_BASE, BENCH_ID_SEED_BASE, SEEDS_PER_TASK
 
 # alpha = 0.34 makes 2 calibration rollouts enough (k = ceil(3 * 0.66) = 2)
 MINI = QUICK.replace(  # as the CLI builds it from the quick preset and MINI_ARGS
@@ -81,15 +82,16 @@ def test_reference_and_calibration_sets_are_disjoint_successful_in_distribution(
     ref, cal = set(sets["reference"]["seeds"]), set(sets["calibration"]["seeds"])
     assert len(ref) == 2 and len(cal) == 2 and not ref & cal
     assert sets["reference"]["failures"] == 0 and sets["calibration"]["failures"] == 0
-    in_pool = range(ID_SEED_BASE, ID_SEED_BASE + SEEDS_PER_TASK)
+    in_pool = range(BENCH_ID_SEED_BASE, BENCH_ID_SEED_BASE + SEEDS_PER_TASK)
     assert all(s in in_pool for s in ref | cal)
     # the first successes by seed go to the reference set, the next to the calibration set
-    assert sorted(ref) == [ID_SEED_BASE, ID_SEED_BASE + 2] and sorted(cal) == [ID_SEED_BASE + 4, ID_SEED_BASE + 6]
+    base = BENCH_ID_SEED_BASE
+    assert sorted(ref) == [base, base + 2] and sorted(cal) == [base + 4, base + 6]
     # the none set: the other in-distribution rollouts and the none evaluation seeds, never ref / cal
     none = set(sets["none"]["seeds"])
-    assert not none & (ref | cal) and {EVAL_SEED_BASE, EVAL_SEED_BASE + 1} <= none
+    assert not none & (ref | cal) and {BENCH_EVAL_SEED_BASE, BENCH_EVAL_SEED_BASE + 1} <= none
     for shift in ("pos", "env", "obj"):
-        assert sets[shift]["seeds"] == [EVAL_SEED_BASE, EVAL_SEED_BASE + 1]
+        assert sets[shift]["seeds"] == [BENCH_EVAL_SEED_BASE, BENCH_EVAL_SEED_BASE + 1]
         assert sets[shift]["strength"] == STRENGTHS[shift]
     bench = _bench(config, root)
     run = bench.runs[0]
@@ -222,6 +224,25 @@ def test_deterministic_policy_skips_sampling_and_ace(tmp_path):
     assert "| Sampling | n/a |" in table and "| ACE | n/a |" in table
 
 
+def test_seed_ranges_are_the_recorded_ones_and_disjoint():
+    """Every seed range is defined once (pfd_gym.seeds) and keeps the values behind the published numbers."""
+    from pfd_gym import seeds
+    from pfd_gym.data.record import demo_seed
+    from pfd_gym.policies.evaluate_success import success_seed
+
+    assert (seeds.DEMO_SEED_BASE, seeds.DEMO_SEEDS_PER_TASK) == (0, 100_000)
+    assert (seeds.SUCCESS_SEED_BASE, seeds.BENCH_ID_SEED_BASE, seeds.BENCH_EVAL_SEED_BASE) == (
+        1_000_000, 2_000_000, 3_000_000)
+    assert seeds.SEEDS_PER_TASK == 1000
+    config = BenchConfig()
+    assert (config.id_seed_base, config.eval_seed_base) == (2_000_000, 3_000_000)
+    assert demo_seed(3, 7) == 300_007 and success_seed(3, 7) == 1_003_007
+    assert id_seed(config, 3, 7) == 2_003_007 and eval_seed(config, 3, 7) == 3_003_007
+    # ten tasks of demonstrations stay below the success table; each range below the next
+    assert demo_seed(9, seeds.DEMO_SEEDS_PER_TASK - 1) < seeds.SUCCESS_SEED_BASE
+    assert success_seed(999, 999) < seeds.BENCH_ID_SEED_BASE and id_seed(config, 999, 999) < seeds.BENCH_EVAL_SEED_BASE
+
+
 def test_too_few_calibration_rollouts_are_refused_naming_the_minimum():
     with pytest.raises(ValueError, match="19"):
         BenchConfig(cal_per_task=4).validate(num_tasks=4)
@@ -261,7 +282,7 @@ def test_worker_processes_do_not_change_the_numbers(mini, tmp_path):
 
 @pytest.mark.slow
 def test_parts_on_several_machines_give_the_same_numbers(mini, tmp_path):
-    from pfd_gym.bench.runner import PartPending
+    from pfd_gym.bench.executor import PartPending
 
     config, _, results = mini
     config = config.replace(figures=False)
@@ -292,14 +313,15 @@ def test_ray_tasks_give_the_same_numbers(mini, tmp_path):
 
 
 def test_unknown_backend_is_refused():
-    from pfd_gym.bench.runner import Executor
+    from pfd_gym.bench.executor import Executor
 
     with pytest.raises(ValueError, match="processes, ray"):
         Executor("/nonexistent", backend="dask")
 
 
 def test_sigma_sweep_labels_fall_back_to_a_per_task_deadline():
-    from pfd_gym.bench.runner import Job, Member, PolicyRun, Shard
+    from pfd_gym.bench.executor import Job
+    from pfd_gym.bench.sets import Member, PolicyRun, Shard
 
     def shard(task):
         return Shard("p", "none", task, [], Job("record", {}, f"rec/{task}.pt"))

@@ -23,7 +23,8 @@ import sys
 import time
 from pathlib import Path
 
-from .config import ALL_SHIFTS, METHODS, PRESETS
+from ..envs import SHIFTS
+from .config import METHODS, PRESETS
 
 DEFAULT_HOME = Path(os.environ.get("PFD_GYM_BENCH", Path.home() / ".cache" / "pfd_gym" / "bench"))
 
@@ -73,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--policies", type=_csv, help="comma-separated policy names; {suite} is replaced by the suite")
     p.add_argument("--suites", type=_csv)
     p.add_argument("--tasks", type=_csv, help="restrict the suite to these tasks")
-    p.add_argument("--shifts", type=_csv, help=f"subset of {','.join(ALL_SHIFTS)}")
+    p.add_argument("--shifts", type=_csv, help=f"subset of {','.join(SHIFTS)}")
     p.add_argument("--strength", type=_strengths, help="e.g. pos=0.5,env=1.0 (default: the env's defaults)")
     p.add_argument("--methods", type=_csv, help=f"subset of {','.join(METHODS)}")
     p.add_argument("--ref-per-task", type=int)
@@ -156,7 +157,7 @@ def run(argv: list[str] | None = None) -> dict:
 
 def main(argv: list[str] | None = None) -> None:
     """The console script (exit status 0 when done, 75 while other --part runs are pending)."""
-    from .runner import PartPending
+    from .executor import PartPending
 
     try:
         run(argv)

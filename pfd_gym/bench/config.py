@@ -5,13 +5,15 @@ same config (and the same output directory) give the same files and numbers,
 whatever ``workers`` is.  ``QUICK`` is the README's configuration, ``FULL`` the
 one behind docs/benchmark.md.
 
-Seeds: episode ``e`` of the ``j``-th task of a suite uses env seed
-``id_seed_base + 1000 * j + e`` in the in-distribution pool (reference and
-calibration sets) and ``eval_seed_base + 1000 * j + e`` in the evaluation
-sets, the same seed under every shift (for a given seed, ``env`` and ``obj``
-show the scene of ``none`` with other looks).  Demonstrations use seeds below
-1,000,000 and `pfd-eval-success` seeds from 1,000,000, so the bench's scenes
-(from 2,000,000) are new to the policies and to the success table.
+Seeds (`pfd_gym.seeds`): episode ``e`` of the ``j``-th task of a suite uses
+env seed ``id_seed_base + 1000 * j + e`` in the in-distribution pool
+(reference and calibration sets; ``BENCH_ID_SEED_BASE`` = 2,000,000) and
+``eval_seed_base + 1000 * j + e`` in the evaluation sets
+(``BENCH_EVAL_SEED_BASE`` = 3,000,000), the same seed under every shift (for a
+given seed, ``env`` and ``obj`` show the scene of ``none`` with other looks).
+Demonstrations use seeds below 1,000,000 and `pfd-eval-success` seeds from
+1,000,000, so the bench's scenes are new to the policies and to the success
+table.
 """
 
 from __future__ import annotations
@@ -22,19 +24,15 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from ..calibration import min_calibration_rollouts
+from ..envs import SHIFTS
 from ..perturb.policy_types import DEFAULT_SIGMA_GRID, POLICY_TYPES
+from ..seeds import BENCH_EVAL_SEED_BASE, BENCH_ID_SEED_BASE, SEEDS_PER_TASK
 
-#: seeds per task in each range (as pfd_gym.evaluate_success)
-SEEDS_PER_TASK = 1000
-ID_SEED_BASE = 2_000_000
-EVAL_SEED_BASE = 3_000_000
-
-SHIFTS = ("pos", "env", "obj")  # the evaluation shifts of the main table
-ALL_SHIFTS = ("none", *SHIFTS)
+#: the shifted evaluation sets, averaged in the main table (every shift of the env but ``none``)
+SHIFTED = tuple(s for s in SHIFTS if s != "none")
 METHODS = ("pfd", "sampling", "ace", "pca_kmeans", "rnd")
 METHOD_LABELS = {"pfd": "PFD", "sampling": "Sampling", "ace": "ACE", "pca_kmeans": "PCA-KMeans", "rnd": "RND"}
 LABEL_RULES = ("env", "seed_parity")
-
 
 
 @dataclass
@@ -64,7 +62,7 @@ class BenchConfig:
     policies: list[str] = field(default_factory=lambda: ["smolvla_{suite}"])
     suites: list[str] = field(default_factory=lambda: ["mw4"])
     tasks: list[str] | None = None  # override the suite's tasks (tests, debugging)
-    shifts: list[str] = field(default_factory=lambda: list(ALL_SHIFTS))
+    shifts: list[str] = field(default_factory=lambda: list(SHIFTS))
     strengths: dict[str, float] = field(default_factory=dict)  # default: the env's DEFAULT_STRENGTH
     ref_per_task: int = 5
     cal_per_task: int = 5
@@ -85,8 +83,8 @@ class BenchConfig:
     k_ablation: list[int] = field(default_factory=lambda: [2, 3, 4, 5])
     monitor_seed: int = 0
     monitor_options: dict[str, dict] = field(default_factory=dict)  # extra kwargs per method
-    id_seed_base: int = ID_SEED_BASE
-    eval_seed_base: int = EVAL_SEED_BASE
+    id_seed_base: int = BENCH_ID_SEED_BASE
+    eval_seed_base: int = BENCH_EVAL_SEED_BASE
     label_rule: str = "env"
     num_curves: int = 3  # failure score curves in the figure
     figures: bool = True
@@ -95,9 +93,9 @@ class BenchConfig:
 
     # ------------------------------------------------------------------ checks
     def validate(self, num_tasks: int | None = None) -> None:
-        unknown = set(self.shifts) - set(ALL_SHIFTS)
+        unknown = set(self.shifts) - set(SHIFTS)
         if unknown:
-            raise ValueError(f"unknown shifts {sorted(unknown)}; valid: {', '.join(ALL_SHIFTS)}")
+            raise ValueError(f"unknown shifts {sorted(unknown)}; valid: {', '.join(SHIFTS)}")
         unknown = set(self.methods) - set(METHODS)
         if unknown:
             raise ValueError(f"unknown methods {sorted(unknown)}; valid: {', '.join(METHODS)}")

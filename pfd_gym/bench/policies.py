@@ -1,7 +1,8 @@
-"""Policies by name: shipped reference checkpoints, or tiny random-weight ones for tests."""
+"""Policies by name (shipped reference checkpoints, or tiny random-weight ones for tests) and their fingerprints."""
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -74,3 +75,20 @@ def load_policy(name: str) -> LoadedPolicy:
     )
     _CACHE[name] = loaded
     return loaded
+
+
+def policy_fingerprint(name: str) -> str:
+    """What the recordings of a policy depend on besides their own parameters: its weights and versions."""
+    import lerobot
+    import torch
+
+    h = hashlib.sha1(f"{name}|torch {torch.__version__}|lerobot {lerobot.__version__}".encode())
+    if name not in TINY_RANDOM:
+        from ..policies.checkpoints import reference_policy_dir
+
+        root = reference_policy_dir(name)
+        for f in sorted(root.iterdir()):
+            if f.is_file():
+                h.update(f.name.encode())
+                h.update(f.read_bytes())
+    return h.hexdigest()[:12]

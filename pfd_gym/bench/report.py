@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..metrics import detection_time_is_reportable, format_detection_time
-from .config import METHOD_LABELS, SHIFTS
+from .config import METHOD_LABELS, SHIFTED
 
 #: The paper's own numbers (PFD on LIBERO-PRO with pi0.5, K = 5; DESIGN.md section 6). Theirs, not ours.
 PAPER = {
@@ -54,7 +54,7 @@ def average(metrics: dict[str, dict], shifts) -> dict[str, float]:
 def assemble(results: dict) -> dict:
     """Add averages (per policy over the shifted sets, and over suites per policy family)."""
     for run in results["policies"].values():
-        shifts = [s for s in SHIFTS if any(s in m["metrics"] for m in run["methods"].values())]
+        shifts = [s for s in SHIFTED if any(s in m["metrics"] for m in run["methods"].values())]
         run["shifts"] = shifts
         for method in run["methods"].values():
             method["average"] = average(method["metrics"], shifts)
@@ -154,7 +154,7 @@ def none_table(run: dict, methods: list[str]) -> str | None:
 def sets_table(run: dict) -> str:
     header = ["set", "strength", "rollouts", "successes", "failures", "success rate"]
     rows = []
-    for name in ("reference", "calibration", "none", *SHIFTS):
+    for name in ("reference", "calibration", "none", *SHIFTED):
         s = run["sets"].get(name)
         if s is None:
             continue

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from .config import BenchConfig
 from .report import markdown, to_jsonable
-from .runner import Bench
+from .protocol import Bench
 from .store import write_json
 
 

@@ -10,10 +10,12 @@ Every episode runs on the training distribution (``shift="none"``) of
 ``task`` is the env's language instruction. Only successful episodes are kept:
 a failed expert episode is dropped and the next seed is tried.
 
-Seeds: episode ``i`` of task number ``j`` (its position in the task list) is
-first tried with seed ``DEMO_SEED_BASE + 100_000 * j + i``; a dropped seed is
-replaced by the next unused one. Evaluation (`pfd_gym.evaluate_success`) uses
-seeds from 1_000_000 on, so demonstrations and evaluation never share a scene.
+Seeds (`pfd_gym.seeds`): episode ``i`` of task number ``j`` (its position in
+the task list) is first tried with seed ``DEMO_SEED_BASE + 100_000 * j + i``
+(``DEMO_SEED_BASE`` = 0); a dropped seed is replaced by the next unused one.
+The success table (`pfd_gym.policies.evaluate_success`) uses seeds from
+1_000_000 on and the benchmark seeds from 2_000_000 on, so demonstrations and
+evaluation never share a scene.
 
 ``--action-noise s`` (default 0.1) executes ``clip(expert + N(0, s^2))`` while
 recording the clean expert action (DART-style noise injection): the
@@ -34,11 +36,10 @@ from pathlib import Path
 
 import numpy as np
 
+from pfd_gym.seeds import DEMO_SEED_BASE, DEMO_SEEDS_PER_TASK
+
 #: Frames per second stored in the dataset (Meta-World's control rate is 80 Hz).
 FPS = 80
-#: First demonstration seed; task j uses seeds from DEMO_SEED_BASE + 100_000 * j.
-DEMO_SEED_BASE = 0
-_SEEDS_PER_TASK = 100_000
 #: Where datasets go when no --root is given.
 DEFAULT_DATA_HOME = Path(os.environ.get("PFD_GYM_DATA", Path.home() / ".cache" / "pfd_gym" / "datasets"))
 
@@ -56,7 +57,7 @@ def default_root(name: str) -> Path:
 
 def demo_seed(task_number: int, episode: int) -> int:
     """The first seed tried for demonstration `episode` of the `task_number`-th task."""
-    return DEMO_SEED_BASE + _SEEDS_PER_TASK * task_number + episode
+    return DEMO_SEED_BASE + DEMO_SEEDS_PER_TASK * task_number + episode
 
 
 def dataset_features(image_size: int = 64, use_videos: bool = False) -> dict[str, dict]:

@@ -5,8 +5,9 @@
 
 ``--episodes`` is per suite and shift, split evenly over the suite's tasks
 (rounded up). Episode ``e`` of the ``j``-th task of the suite uses env seed
-``first_seed + 1000 * j + e`` (default first seed 1_000_000, disjoint from the
-demonstration seeds of `pfd_gym.data.record`) under every shift, so for a given
+``first_seed + 1000 * j + e`` (default first seed ``SUCCESS_SEED_BASE`` =
+1_000_000 of `pfd_gym.seeds`, disjoint from the demonstration seeds of
+`pfd_gym.data.record` and from the benchmark's) under every shift, so for a given
 seed ``env`` and ``obj`` show the scene of ``none`` with other looks. The
 policy's own randomness (SmolVLA's flow-matching noise) is seeded with the
 same number through ``torch.manual_seed`` at every reset.
@@ -29,17 +30,15 @@ from pathlib import Path
 
 import numpy as np
 
-#: First evaluation seed (demonstrations use seeds below 1_000_000).
-EVAL_SEED_BASE = 1_000_000
-_SEEDS_PER_TASK = 1000
-SHIFT_ORDER = ("none", "pos", "env", "obj")
+from pfd_gym.envs import ENV_ID, SHIFTS
+from pfd_gym.seeds import SEEDS_PER_TASK, SUCCESS_SEED_BASE
 
 _POLICY_CACHE: dict = {}
 
 
-def eval_seed(task_number: int, episode: int, first_seed: int = EVAL_SEED_BASE) -> int:
-    """Env seed of evaluation `episode` of the `task_number`-th task of a suite."""
-    return first_seed + _SEEDS_PER_TASK * task_number + episode
+def success_seed(task_number: int, episode: int, first_seed: int = SUCCESS_SEED_BASE) -> int:
+    """Env seed of success-table `episode` of the `task_number`-th task of a suite."""
+    return first_seed + SEEDS_PER_TASK * task_number + episode
 
 
 def _get_policy(name: str):
@@ -84,7 +83,7 @@ def evaluate_job(job: dict) -> dict:
     torch.set_num_threads(job["threads"])
     policy, pre, post = _get_policy(job["policy"])
     env = gym.make(
-        "pfd_gym/MetaWorld-v0",
+        ENV_ID,
         task=job["task"],
         shift=job["shift"],
         strength=job["strength"],
@@ -104,10 +103,10 @@ def evaluate_job(job: dict) -> dict:
 def evaluate(
     policies: list[str],
     suite: str = "mw4",
-    shifts: list[str] = list(SHIFT_ORDER),
+    shifts: list[str] = list(SHIFTS),
     episodes: int = 60,
     strengths: dict[str, float] | None = None,
-    first_seed: int = EVAL_SEED_BASE,
+    first_seed: int = SUCCESS_SEED_BASE,
     max_episode_steps: int = 200,
     workers: int = 1,
     threads: int = 1,
@@ -148,7 +147,7 @@ def evaluate(
                         image_size=image_size,
                         max_episode_steps=max_episode_steps,
                         threads=threads,
-                        seeds=[eval_seed(j, e, first_seed) for e in range(per_task)],
+                        seeds=[success_seed(j, e, first_seed) for e in range(per_task)],
                     )
                 )
     previous = {_job_key(r): r for r in done or []}
@@ -202,7 +201,7 @@ def markdown_tables(results: list[dict]) -> str:
         by_cell[r["policy"], r["shift"]].extend(r["episodes"])
         by_task[r["policy"], r["shift"], r["task"]].extend(r["episodes"])
         strengths[r["shift"]] = r["strength"]
-    shifts.sort(key=lambda s: SHIFT_ORDER.index(s) if s in SHIFT_ORDER else 99)
+    shifts.sort(key=lambda s: SHIFTS.index(s) if s in SHIFTS else 99)
     suite = results[0]["suite"] if results else "?"
     head = [f"{s} ({strengths[s]:g})" if s != "none" else s for s in shifts]
     lines = [f"Success rate (%) on suite `{suite}`, shift (strength); episodes per cell in brackets.", ""]
@@ -238,10 +237,10 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--policies", default="smolvla_mw4,act_mw4", help="comma-separated checkpoint names or dirs")
     parser.add_argument("--suite", default="mw4")
-    parser.add_argument("--shifts", default=",".join(SHIFT_ORDER))
+    parser.add_argument("--shifts", default=",".join(SHIFTS))
     parser.add_argument("--episodes", type=int, default=60, help="per suite and shift (split over the tasks)")
     parser.add_argument("--strength", default=None, help="e.g. pos=0.5,env=1.0 (default: the env's defaults)")
-    parser.add_argument("--first-seed", type=int, default=EVAL_SEED_BASE)
+    parser.add_argument("--first-seed", type=int, default=SUCCESS_SEED_BASE)
     parser.add_argument("--max-episode-steps", type=int, default=200)
     parser.add_argument("--workers", type=int, default=1, help="parallel processes")
     parser.add_argument("--threads", type=int, default=1, help="torch threads per process")

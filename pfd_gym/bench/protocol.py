@@ -1,0 +1,332 @@
+"""The protocol, stage by stage, over shards that run anywhere and resume from their files.
+
+1. record: the in-distribution pool (seeds in order until every task has
+   ``ref_per_task + cal_per_task`` successes) and the evaluation sets
+   (``eval_per_task`` seeds per task under each shift), every rollout once,
+   with the base policy, its inputs recorded;
+2. sets: the first successes of each task (by seed) form the reference set,
+   the next ones the calibration set; every other in-distribution rollout
+   joins the ``none`` evaluation set (natural failures);
+3. sigma: PFD at every sigma of the grid on the ``none`` set; ``sigma="auto"``
+   takes the one with the highest AUROC there (never a shifted set);
+4. fit: ACE, PCA-KMeans and RND on the reference set;
+5. score: every monitor on the same recorded inferences of the calibration and
+   evaluation sets (and PFD / Sampling at every K of the ablation);
+6. metrics through `pfd_gym.evaluation.calibrate_and_evaluate`.
+
+Every shard is a file named by a hash of what it depends on; a stage skips
+the shards whose file exists, so an interrupted run resumes where it stopped
+and a rerun recomputes nothing.  The shards and sets are `pfd_gym.bench.sets`,
+where the jobs run is `pfd_gym.bench.executor`.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .config import BenchConfig
+from .executor import Executor, Job
+from .policies import load_policy, policy_fingerprint
+from .sets import PolicyRun, describe_sets, eval_shards, grow_pool, load_summaries, make_sets, start_pool
+from .store import digest, read_json, safe
+
+
+class Bench:
+    """One benchmark run over the suites and policies of a config, in ``root``."""
+
+    def __init__(self, config: BenchConfig, root: str | Path, workers: int = 1, progress: bool = True,
+                 log: Callable[[str], None] | None = None, part: tuple[int, int] | None = None,
+                 backend: str = "processes", ray_address: str | None = None):
+        self.config = config
+        self.root = Path(root)
+        self.workers = workers
+        self.progress = progress
+        self.log = log or (lambda msg: None)
+        self.executor = Executor(self.root, workers, progress, part, backend=backend, ray_address=ray_address)
+        self.runs: list[PolicyRun] = []
+        self.scores_cache: dict[str, dict[str, list[float]]] = {}
+
+    # ------------------------------------------------------------------ entry point
+    def run(self) -> dict:
+        from .report import assemble
+
+        start = time.perf_counter()
+        with self.executor:
+            self.prepare()
+            self.record()
+            for run in self.runs:
+                self.make_sets(run)
+            results = {"policies": {}}
+            for run in self.runs:
+                results["policies"][f"{run.suite}/{run.name}"] = self.evaluate(run)
+        results["config"] = self.config.to_dict()
+        results["timing"] = {
+            "wall_seconds": time.perf_counter() - start,
+            "job_seconds": dict(self.executor.seconds),
+            "jobs_computed": {k: len(v) for k, v in self.executor.computed.items()},
+            "workers": self.workers,
+        }
+        return assemble(results)
+
+    # ------------------------------------------------------------------ 0. policies
+    def prepare(self) -> None:
+        from ..envs import suite_tasks
+
+        cfg = self.config
+        cfg.validate()
+        for suite in cfg.suites:
+            tasks = list(cfg.tasks or suite_tasks(suite))
+            cfg.validate(len(tasks))
+            for name in cfg.policy_names(suite):
+                loaded = load_policy(name)
+                self.runs.append(PolicyRun(
+                    name=name, suite=suite, tasks=tasks, type=loaded.type, stochastic=loaded.stochastic,
+                    fingerprint=policy_fingerprint(name), image_size=int(cfg.image_size or loaded.image_size),
+                ))
+
+    # ------------------------------------------------------------------ 1. record
+    def record(self) -> None:
+        """Record the first round of every pool and every evaluation set, then grow the pools until they suffice."""
+        cfg = self.config
+        jobs = []
+        for run in self.runs:
+            for task in run.tasks:
+                jobs += [s.job for s in start_pool(cfg, run, task)]
+            for shift in cfg.shifts:
+                run.evals[shift] = eval_shards(cfg, run, shift)
+                jobs += [s.job for s in run.evals[shift]]
+        self.executor.run(jobs, "record")
+        for round_ in range(1, 1000):
+            jobs = []
+            for run in self.runs:
+                load_summaries(self.root, run.shards())
+                for task in run.tasks:
+                    jobs += [s.job for s in grow_pool(cfg, run, task)]
+            if not jobs:
+                break
+            self.executor.run(jobs, f"record pool (round {round_ + 1})")
+
+    # ------------------------------------------------------------------ 2. sets
+    def make_sets(self, run: PolicyRun) -> None:
+        """Reference, calibration and evaluation sets of ``run`` from its recorded shards (`sets.make_sets`)."""
+        make_sets(self.config, run)
+
+    def eval_shifts(self, run: PolicyRun) -> list[str]:
+        return [s for s in self.config.shifts if s in run.sets]
+
+    # ------------------------------------------------------------------ 3.-5. monitors
+    def spec(self, run: PolicyRun, method: str, k: int | None = None, sigma: float | None = None) -> dict:
+        cfg = self.config
+        k = cfg.num_variants if k is None else k
+        extra = dict(cfg.monitor_options.get(method, {}))
+        if method == "pfd":
+            return {"method": "pfd", "sigma": float(sigma), "num_variants": k, "rank": cfg.rank,
+                    "seed": cfg.monitor_seed, **extra}
+        if method in ("sampling", "ace"):
+            return {"method": method, "num_samples": k, "seed": cfg.monitor_seed, **extra}
+        return {"method": method, "seed": cfg.monitor_seed, **extra}
+
+    def applicable(self, run: PolicyRun, method: str) -> bool:
+        return run.stochastic or method not in ("sampling", "ace")
+
+    def fit_job(self, run: PolicyRun, spec: dict) -> Job:
+        by_shard: dict[str, dict] = {}
+        for m in run.sets["reference"]:
+            by_shard.setdefault(m.shard.rel, {"path": m.shard.rel, "seeds": []})["seeds"].append(m.seed)
+        params = {"policy": run.name, "policy_id": run.fingerprint, "spec": spec,
+                  "reference": list(by_shard.values()), "threads": self.config.threads}
+        return Job("fit", params, f"fits/{safe(run.name)}/{spec['method']}_{digest(params)}.pkl",
+                   units=len(run.sets["reference"]))
+
+    def needs_fit(self, spec: dict) -> bool:
+        from ..monitors import MONITORS
+
+        return MONITORS[spec["method"]].requires_reference
+
+    def score_jobs(self, run: PolicyRun, spec: dict, set_names: list[str]) -> list[Job]:
+        """One job per recording shard of the named sets: every rollout of it outside the reference set."""
+        fit = self.fit_job(run, spec).rel if self.needs_fit(spec) else None
+        reference = {m.seed for m in run.sets["reference"]}
+        shards = {m.shard.rel: m.shard for name in set_names for m in run.sets[name]}
+        key = f"{spec['method']}_{digest({'spec': spec, 'fit': fit})}"
+        jobs = []
+        for rel, shard in sorted(shards.items()):
+            seeds = [s for s in shard.seeds if s not in reference]
+            if not seeds:
+                continue
+            params = {"policy": run.name, "policy_id": run.fingerprint, "spec": spec, "fit": fit, "shard": rel,
+                      "seeds": seeds, "score_batch": self.config.score_batch, "threads": self.config.threads}
+            stem = Path(rel).stem.rsplit("_", 1)[0]
+            out = f"scores/{safe(run.name)}/{key}/{shard.shift}/{shard.task}/{stem}_{digest(params)}.json"
+            jobs.append(Job("score", params, out, units=len(seeds)))
+        return jobs
+
+    def ensure_scores(self, run: PolicyRun, specs: list[dict], set_names: list[str], desc: str) -> None:
+        fits = [self.fit_job(run, s) for s in specs if self.needs_fit(s)]
+        self.executor.run(fits, f"fit {run.name}")
+        jobs = [j for s in specs for j in self.score_jobs(run, s, set_names)]
+        self.executor.run(jobs, desc)
+
+    def raw_scores(self, run: PolicyRun, spec: dict, set_name: str) -> list[np.ndarray]:
+        """The raw u_t trace of every member of a set, in the set's order."""
+        names = [set_name] if set_name != "calibration" else ["calibration"]
+        lookup: dict[tuple[str, int], list[float]] = {}
+        for job in self.score_jobs(run, spec, names):
+            path = self.root / job.rel
+            if job.rel not in self.scores_cache:
+                self.scores_cache[job.rel] = read_json(path)["scores"]
+            for seed, trace in self.scores_cache[job.rel].items():
+                lookup[job.params["shard"], int(seed)] = trace
+        return [np.asarray(lookup[m.shard.rel, m.seed], dtype=float) for m in run.sets[set_name]]
+
+    def metrics(self, run: PolicyRun, spec: dict, shifts: list[str]) -> dict[str, dict]:
+        from ..evaluation import calibrate_and_evaluate
+
+        cal = self.raw_scores(run, spec, "calibration")
+        out = {}
+        for shift in shifts:
+            members = run.sets[shift]
+            raw = self.raw_scores(run, spec, shift)
+            failed = [not m.success for m in members]
+            out[shift] = calibrate_and_evaluate(cal, raw, failed, alpha=self.config.alpha, window=self.config.window)
+        return out
+
+    # ------------------------------------------------------------------ per policy
+    def choose_sigma(self, run: PolicyRun) -> tuple[float, dict]:
+        from ..perturb.policy_types import POLICY_TYPES
+
+        cfg = self.config
+        setting = cfg.sigma_for(run.name)
+        sweep = run.name in cfg.sweep_policy_names(run.suite) and "none" in run.sets
+        info: dict[str, Any] = {"setting": setting, "grid": [], "sweep": {},
+                                "set": {"failures": sum(not m.success for m in run.sets.get("none", [])),
+                                        "successes": sum(m.success for m in run.sets.get("none", []))}}
+        preset = POLICY_TYPES[run.type].sigma if run.type in POLICY_TYPES else 0.1
+        labels = self.sweep_labels(run) if sweep else None
+        if sweep and labels is None:
+            sweep = False
+            info["skipped"] = (f"the in-distribution set has {info['set']['failures']} failures and "
+                               f"{info['set']['successes']} successes: no AUROC to sweep")
+        if sweep:
+            failed, lengths, info["labels"] = labels
+            grid = cfg.grid_for(run.type)
+            info["grid"] = grid
+            specs = [self.spec(run, "pfd", sigma=s) for s in grid]
+            self.ensure_scores(run, specs, ["calibration", "none"], f"sigma sweep {run.name}")
+            from ..evaluation import calibrate_and_evaluate
+
+            for sigma, spec in zip(grid, specs):
+                cal = self.raw_scores(run, spec, "calibration")
+                raw = [r[:n] for r, n in zip(self.raw_scores(run, spec, "none"), lengths)]
+                info["sweep"][repr(float(sigma))] = calibrate_and_evaluate(
+                    cal, raw, failed, alpha=cfg.alpha, window=cfg.window)
+        if setting != "auto":
+            return float(setting), {**info, "chosen": float(setting), "rule": "fixed by the config"}
+        aurocs = {float(s): v["auroc"] for s, v in info["sweep"].items() if not math.isnan(v["auroc"])}
+        if not aurocs:
+            why = info.get("skipped") or "no finite AUROC in the sweep"
+            return float(preset), {**info, "chosen": float(preset), "rule": f"the {run.type} preset ({why})"}
+        best = max(aurocs.values())
+        chosen = min(s for s, a in aurocs.items() if a == best)  # ties: the smallest sigma
+        return chosen, {**info, "chosen": chosen, "rule": "argmax AUROC on the in-distribution (none) set"}
+
+    def sweep_labels(self, run: PolicyRun) -> tuple[list[bool], list[int], dict] | None:
+        """Failure labels and score lengths of the in-distribution set for the sigma sweep.
+
+        With natural failures and successes there, the env's labels and whole
+        rollouts. A policy that never fails in distribution leaves nothing to
+        rank, so then a rollout counts as failed when it has not succeeded by
+        its task's median number of inferences over the set's successful
+        rollouts (a time budget, as a shorter ``max_episode_steps`` would
+        impose), and it is scored on the inferences before that deadline only:
+        what a run with that time limit would have seen. Only in-distribution
+        rollouts are used, never a shifted set. None when even that has one
+        class only.
+        """
+        members = run.sets["none"]
+        fails = sum(not m.success for m in members)
+        if fails and fails < len(members):
+            return ([not m.success for m in members], [m.inferences for m in members],
+                    {"rule": "env", "failures": fails, "successes": len(members) - fails})
+        deadline = {}
+        for task in run.tasks:
+            ok = [m.inferences for m in members if m.success and m.shard.task == task]
+            if ok:
+                deadline[task] = int(np.median(ok))
+        failed, lengths = [], []
+        for m in members:
+            d = deadline.get(m.shard.task, m.inferences)
+            failed.append(not m.success or m.inferences > d)
+            lengths.append(min(m.inferences, d))
+        n = sum(failed)
+        if not n or n == len(failed):
+            return None
+        return failed, lengths, {"rule": "deadline", "deadline_inferences": deadline, "failures": n,
+                                 "successes": len(failed) - n}
+
+    def evaluate(self, run: PolicyRun) -> dict:
+        cfg = self.config
+        sigma, sigma_info = self.choose_sigma(run)
+        shifts = self.eval_shifts(run)
+        methods = [m for m in cfg.methods if self.applicable(run, m)]
+        main = {m: self.spec(run, m, sigma=sigma) for m in methods}
+        ablation_methods = [m for m in ("pfd", "sampling") if m in methods]
+        ablation = {(m, k): self.spec(run, m, k=k, sigma=sigma) for m in ablation_methods for k in cfg.k_ablation}
+        # the ablations are reported on the shifted sets only (the none set is the sigma sweep's)
+        shifted = [s for s in shifts if s != "none"] or shifts
+        self.ensure_scores(run, list(main.values()), ["calibration", *shifts], f"score {run.name}")
+        extra = [s for s in ablation.values() if s not in main.values()]
+        self.ensure_scores(run, extra, ["calibration", *shifted], f"K ablation {run.name}")
+        result: dict[str, Any] = {
+            "policy": run.name, "suite": run.suite, "tasks": run.tasks, "policy_type": run.type,
+            "stochastic": run.stochastic, "fingerprint": run.fingerprint, "image_size": run.image_size,
+            "sigma": sigma, "sigma_selection": sigma_info,
+            "methods": {m: {"spec": spec, "metrics": self.metrics(run, spec, shifts)} for m, spec in main.items()},
+            "not_applicable": {m: "deterministic policy: every sample would be the same chunk"
+                               for m in cfg.methods if not self.applicable(run, m)},
+            "k_ablation": {m: {str(k): {s: v["auroc"] for s, v in self.metrics(run, spec, shifted).items()}
+                               for (mm, k), spec in ablation.items() if mm == m} for m in ablation_methods},
+            "sets": describe_sets(cfg, run),
+        }
+        if cfg.sigma_sensitivity:
+            grid = cfg.grid_for(run.type)
+            specs = [self.spec(run, "pfd", sigma=s) for s in grid]
+            self.ensure_scores(run, specs, ["calibration", *shifted], f"sigma sensitivity {run.name}")
+            result["sigma_sensitivity"] = {
+                repr(float(s)): {sh: v["auroc"] for sh, v in self.metrics(run, spec, shifted).items()}
+                for s, spec in zip(grid, specs)
+            }
+        if "pfd" in main:  # the figure's data, kept in the results with or without the figure
+            result["curves"] = self.curves(run, main["pfd"], shifts)
+        return result
+
+    def curves(self, run: PolicyRun, spec: dict, shifts: list[str]) -> list[dict]:
+        """Score curves of a few failures (one per shift in turn) for the figure."""
+        from ..evaluation import max_scores, windowed
+        from ..metrics import first_alarm
+
+        cal = self.raw_scores(run, spec, "calibration")
+        from ..calibration import conformal_threshold
+
+        threshold = conformal_threshold(max_scores(windowed(cal, self.config.window)), self.config.alpha)
+        candidates: dict[str, list] = {}
+        for shift in [s for s in shifts if s != "none"] or shifts:
+            traces = windowed(self.raw_scores(run, spec, shift), self.config.window)
+            fails = [(m, t) for m, t in zip(run.sets[shift], traces) if not m.success and len(t)]
+            flagged = [(m, t) for m, t in fails if first_alarm(t, threshold) is not None]
+            candidates[shift] = flagged + [x for x in fails if x not in flagged]
+        picked = []
+        while len(picked) < self.config.num_curves and any(candidates.values()):
+            for shift in list(candidates):
+                if candidates[shift] and len(picked) < self.config.num_curves:
+                    m, trace = candidates[shift].pop(0)
+                    picked.append({"shift": shift, "task": m.shard.task, "seed": m.seed, "shard": m.shard.rel,
+                                   "trace": [float(x) for x in trace], "threshold": threshold,
+                                   "first_alarm": first_alarm(trace, threshold)})
+        return picked
