@@ -47,7 +47,7 @@ if [ -f "$RUN/checkpoints/last/training_state/training_step.json" ]; then
 fi
 if [ "$step" -ge "$STEPS" ]; then
     log "the run is at step $step >= $STEPS: export only"
-    "$PY" -m pfd_gym.train smolvla --output-dir "$RUN" --export-only --export "$EXPORT" \
+    "$PY" -m pfd_gym.policies.train smolvla --output-dir "$RUN" --export-only --export "$EXPORT" \
         --weights-dtype float16 >> "$HOME_DIR/train.log" 2>&1
     exit 0
 fi
@@ -62,6 +62,6 @@ fi
 args+=(--threads 2 --export "$EXPORT" --weights-dtype float16)
 log "from step $step: pfd-train ${args[*]}"
 rc=0
-nice -n 19 "$PY" -m pfd_gym.train "${args[@]}" >> "$HOME_DIR/train.log" 2>&1 || rc=$?
+nice -n 19 "$PY" -m pfd_gym.policies.train "${args[@]}" >> "$HOME_DIR/train.log" 2>&1 || rc=$?
 log "pfd-train exited with status $rc"
 exit $rc
