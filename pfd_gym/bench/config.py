@@ -1,4 +1,4 @@
-"""What one benchmark run is: policies, suites, set sizes, seeds, monitors (DESIGN.md sections 2-3).
+"""What one benchmark run is: policies, suites, set sizes, seeds, monitors (docs/method.md).
 
 A :class:`BenchConfig` fixes every number a run depends on; two runs with the
 same config (and the same output directory) give the same files and numbers,

@@ -1,6 +1,6 @@
 """Tables of the paper from a benchmark's results: bold best, underlined second, averages.
 
-Detection time follows DESIGN.md section 2 item 9: shown in parentheses and
+Detection time follows docs/method.md item 9: shown in parentheses and
 left out of averages when TPR < 0.4 or TNR < 0.4
 (`pfd_gym.metrics.format_detection_time`).  Higher is better for AUROC and
 balanced accuracy, lower (earlier) for detection time; only reportable
@@ -17,7 +17,7 @@ import numpy as np
 from ..metrics import detection_time_is_reportable, format_detection_time
 from .config import METHOD_LABELS, SHIFTED
 
-#: The paper's own numbers (PFD on LIBERO-PRO with pi0.5, K = 5; DESIGN.md section 6). Theirs, not ours.
+#: The paper's own numbers (PFD on LIBERO-PRO with pi0.5, K = 5; docs/method.md, last section). Theirs, not ours.
 PAPER = {
     "setting": "LIBERO-PRO, pi0.5, K = 5 (the PFD paper)",
     "average": {
