@@ -294,3 +294,37 @@ def test_suites_have_instructions_and_experts() -> None:
     assert len(set(descriptions)) == len(descriptions)
     for task in envs.TASKS:
         assert envs.make_expert(task) is not None
+
+
+def test_fixed_length_episodes_keep_stepping_after_success_and_report_it() -> None:
+    """pfd-bench --fixed-length: the env does not terminate at success; the bench labels it a success."""
+    from pfd_gym.bench.jobs import make_env
+
+    params = {"task": "button-press-topdown-v3", "shift": "none", "strength": 0.0, "image_size": 32,
+              "max_episode_steps": 150, "fixed_length": True}
+    env = make_env(params)
+    expert = envs.make_expert("button-press-topdown-v3")
+    _, info = env.reset(seed=SEED)
+    successes, steps = [], 0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        while True:
+            _, _, terminated, truncated, info = env.step(expert.get_action(info["state"]))
+            steps += 1
+            successes.append(bool(info["is_success"]))
+            assert not terminated, f"terminated at step {steps}"
+            if truncated:
+                break
+    env.close()
+    assert steps == 150 and any(successes) and successes.index(True) < 149
+    params = dict(params, fixed_length=False)  # the default ends the episode at the first success
+    env = make_env(params)
+    _, info = env.reset(seed=SEED)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for step in range(1, 151):
+            _, _, terminated, truncated, info = env.step(expert.get_action(info["state"]))
+            if terminated or truncated:
+                break
+    env.close()
+    assert terminated and info["is_success"] and step == successes.index(True) + 1

@@ -83,6 +83,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pool-max-per-task", type=int)
     p.add_argument("--shard-size", type=int)
     p.add_argument("--max-episode-steps", type=int)
+    p.add_argument("--fixed-length", action="store_true", default=None,
+                   help="every episode runs its max_episode_steps (no termination at success; success = achieved "
+                        "at some step), which removes the episode-length confound")
     p.add_argument("--num-variants", type=int, help="K of every method")
     p.add_argument("--alpha", type=float)
     p.add_argument("--sigma", type=_sigma, help="'auto', a float, or policy=value,...")
@@ -114,7 +117,7 @@ _FIELDS = {
     "eval_per_task": "eval_per_task", "pool_max_per_task": "pool_max_per_task", "shard_size": "shard_size",
     "max_episode_steps": "max_episode_steps", "num_variants": "num_variants", "alpha": "alpha", "sigma": "sigma", "sigma_grid": "sigma_grid",
     "sigma_sweep": "sigma_sweep_policies", "sigma_sensitivity": "sigma_sensitivity", "k_ablation": "k_ablation", "monitor_seed": "monitor_seed",
-    "label_rule": "label_rule",
+    "label_rule": "label_rule", "fixed_length": "fixed_length",
 }
 
 

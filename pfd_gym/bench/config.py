@@ -70,6 +70,9 @@ class BenchConfig:
     pool_max_per_task: int = 60
     shard_size: int = 5
     max_episode_steps: int = 200
+    # every episode runs to max_episode_steps whatever happens (the env keeps stepping after success;
+    # success = achieved at some step): episode length then cannot separate the classes (docs/method.md item 10)
+    fixed_length: bool = False
     image_size: int | None = None  # None: the checkpoint's training image size (else 64)
     methods: list[str] = field(default_factory=lambda: list(METHODS))
     num_variants: int = 5  # K of every method

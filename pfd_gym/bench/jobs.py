@@ -109,6 +109,7 @@ def make_env(params: dict):
         strength=params["strength"],
         image_size=params["image_size"],
         max_episode_steps=params["max_episode_steps"],
+        terminate_on_success=not params.get("fixed_length", False),
     )
 
 

@@ -96,6 +96,8 @@ def record_shard(config: BenchConfig, run: PolicyRun, shift: str, task: str, see
         "max_episode_steps": config.max_episode_steps, "image_size": run.image_size,
         "label_rule": config.label_rule, "threads": config.threads,
     }
+    if config.fixed_length:  # only then: the job keys of ordinary runs stay what they were
+        params["fixed_length"] = True
     rel = f"rec/{safe(run.name)}/{shift}/{task}/{seeds[0]}-{seeds[-1]}_{digest(params)}.pt"
     return Shard(run.name, shift, task, list(seeds), Job("record", params, rel, units=len(seeds)))
 
