@@ -3,6 +3,8 @@ import os
 os.environ.setdefault("HF_HUB_OFFLINE", "1")  # nothing may come from a hub
 os.environ.setdefault("TOKENIZERS_PARALLELISM", "false")
 
+from contextlib import contextmanager
+
 import pytest
 import torch
 
@@ -90,3 +92,18 @@ def explicitly_perturbed_chunks(policy, pfd, batch, noise):
                 variant.get_submodule(name).weight += d[k]
         chunks.append(variant.predict_action_chunk(dict(batch), **({"noise": noise} if noise is not None else {})))
     return torch.stack(chunks)
+
+
+@contextmanager
+def raising_inside(policy):
+    """The policy's action output projection raises while the block runs: an exception mid-forward."""
+
+    def explode(*args, **kwargs):
+        raise RuntimeError("boom inside the policy")
+
+    handle = policy.model.action_out_proj.register_forward_hook(explode)
+    try:
+        with pytest.raises(RuntimeError, match="boom"):
+            yield
+    finally:
+        handle.remove()

@@ -146,21 +146,14 @@ def test_every_monitor_executes_the_unmonitored_chunk(smolvla, monitor):
 
 
 def test_every_monitor_leaves_weights_hooks_and_methods_alone_also_after_an_exception(smolvla, monitor):
-    from conftest import assert_same_weights, hook_count, snapshot
+    from conftest import assert_same_weights, hook_count, raising_inside, snapshot
 
     policy, batch = smolvla
     before, hooks, methods = snapshot(policy), hook_count(policy), set(vars(policy)) | set(vars(policy.model))
     monitor.predict(dict(batch), noise=_noise(policy))
 
-    def explode(*args, **kwargs):
-        raise RuntimeError("boom inside the policy")
-
-    handle = policy.model.action_out_proj.register_forward_hook(explode)
-    try:
-        with pytest.raises(RuntimeError, match="boom"):
-            monitor.predict(dict(batch), noise=_noise(policy))
-    finally:
-        handle.remove()
+    with raising_inside(policy):
+        monitor.predict(dict(batch), noise=_noise(policy))
     assert_same_weights(policy, before)
     assert hook_count(policy) == hooks and set(vars(policy)) | set(vars(policy.model)) == methods
 

@@ -6,7 +6,7 @@ from pfd_gym.memory import allocated_bytes, cpu_allocator_available
 from pfd_gym.perturb import resolve_targets
 from pfd_gym.scoring import chunk_variance
 
-from conftest import assert_same_weights, explicitly_perturbed_chunks, hook_count, snapshot
+from conftest import assert_same_weights, explicitly_perturbed_chunks, hook_count, raising_inside, snapshot
 
 
 def _noise(policy, batch_size=2, seed=0):
@@ -111,16 +111,8 @@ def test_weights_and_hooks_untouched_after_success_and_after_an_exception(smolvl
     assert_same_weights(policy, before)
     assert hook_count(policy) == hooks and "embed_prefix" not in vars(policy.model)
 
-    def explode(*args, **kwargs):
-        raise RuntimeError("boom inside the policy")
-
-    action_out = policy.model.action_out_proj
-    handle = action_out.register_forward_hook(explode)
-    try:
-        with pytest.raises(RuntimeError, match="boom"):
-            pfd.predict(dict(batch), noise=_noise(policy))
-    finally:
-        handle.remove()
+    with raising_inside(policy):
+        pfd.predict(dict(batch), noise=_noise(policy))
     assert_same_weights(policy, before)
     assert hook_count(policy) == hooks and "embed_prefix" not in vars(policy.model)
 
