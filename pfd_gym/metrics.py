@@ -1,15 +1,22 @@
-"""Failure-detection metrics over evaluation rollouts (docs/method.md, item 9).
+"""Failure-detection metrics over evaluation rollouts (docs/method.md, items 9-10).
 
 Failures are the positive class.  ``rollout_scores`` are U_max per rollout,
-``score_traces`` the per-inference U_t of each rollout.
+``score_traces`` the per-inference U_t of each rollout; :func:`matched_auroc`
+takes raw u_t traces and a window, as :mod:`pfd_gym.evaluation` does.
+:func:`bootstrap_ci` and :func:`paired_bootstrap_pvalue` resample rollouts
+for intervals and paired comparisons of any of these metrics.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
+from scipy import stats
 from sklearn.metrics import roc_auc_score
+
+from .scoring import sliding_window
 
 # Detection times are only meaningful when the detector works at all.
 MIN_RATE_FOR_DETECTION_TIME = 0.4
@@ -96,3 +103,224 @@ def summarize(score_traces, failed, threshold: float) -> dict[str, float | int]:
         "num_failures": int(failed.sum()),
         "num_successes": int((~failed).sum()),
     }
+
+
+# ---------------------------------------------------------------- length-controlled AUROC (item 10)
+
+
+def matched_auroc(traces, failed, groups, window: int | None = 5) -> float:
+    """Length-matched AUROC (docs/method.md, item 10): failures are the positive class.
+
+    ``traces`` are the **raw** u_t traces of the evaluation rollouts, as
+    :func:`pfd_gym.evaluation.calibrate_and_evaluate` takes them; they are
+    windowed here with :func:`pfd_gym.scoring.sliding_window` (``window``
+    T_w, zero-padded start).  Pass ``window=None`` for traces that are already
+    windowed U_t (from :func:`pfd_gym.evaluation.windowed`).  ``groups`` (one
+    label per rollout, e.g. the task) restricts the pairs to one group.
+
+    Over every (failure f, success s) pair of the same group, with L_s the
+    success's number of inferences, the pair scores 1 when
+    ``max_{t <= L_s} U^f_t > max_{t <= L_s} U^s_t``, 1/2 when they are equal
+    and 0 otherwise; a failure shorter than L_s enters with all of its
+    inferences.  The result is the mean over all pairs (every pair weighs the
+    same, so a group weighs by its number of pairs); NaN when no group has
+    both a failure and a success.  The pairs are compared by broadcasting the
+    failures' running maxima against the successes' maxima: one comparison
+    per pair, with no ranking that sklearn's AUROC would provide (each pair
+    sees its own prefix of the failure).
+
+    For a score independent of the outcome the expectation is 1/2 over the
+    pairs in which the failure lasts at least L_s inferences (both sides are
+    then the maximum of L_s exchangeable windowed scores); a failure shorter
+    than its success has fewer inferences to peak on, so such pairs pull an
+    uninformative score below 1/2.  In pfd-bench every failure runs to the
+    time limit, so there are no such pairs.
+
+    Example: two failures and two successes of one task, given as U_t traces:
+        >>> f1, f2 = [0.1, 0.3, 0.2, 0.9], [0.3, 0.4]
+        >>> s1, s2 = [0.2, 0.4, 0.1], [0.4, 0.2, 0.6, 0.1, 0.1]
+        >>> # (f1,s1): 0.3 < 0.4 -> 0; (f1,s2): 0.9 > 0.6 -> 1; (f2,s1): 0.4 = 0.4 -> 1/2; (f2,s2): 0
+        >>> matched_auroc([f1, f2, s1, s2], [1, 1, 0, 0], ["a"] * 4, window=None)
+        0.375
+        >>> auroc([0.9, 0.4, 0.4, 0.6], [1, 1, 0, 0])  # the ordinary AUROC of the same U_max
+        0.625
+    """
+    failed = np.asarray(failed, dtype=bool).ravel()
+    groups = np.asarray(groups).ravel()
+    if not len(traces) == len(failed) == len(groups):
+        raise ValueError(f"{len(traces)} traces, {len(failed)} failure labels and {len(groups)} groups")
+    scores = [np.asarray(t, dtype=float).ravel() for t in traces]
+    if window is not None:
+        scores = [sliding_window(u, window) for u in scores]
+    lengths = np.array([len(u) for u in scores], dtype=int)
+    if len(lengths) and lengths.min() == 0:
+        raise ValueError(f"rollout {int(np.argmin(lengths))} has no inferences: it has no windowed maximum to compare")
+    if not len(lengths):
+        return float("nan")
+    flat = np.concatenate(scores)
+    if np.isnan(flat).any():
+        raise ValueError(f"rollout {int(np.flatnonzero([np.isnan(u).any() for u in scores])[0])}'s scores contain NaN")
+    # running maximum of every rollout (rows), held at its last value past its end (-inf padding)
+    running = np.full((len(scores), int(lengths.max())), -np.inf)
+    running[np.arange(running.shape[1]) < lengths[:, None]] = flat
+    np.maximum.accumulate(running, axis=1, out=running)
+    peak = running[np.arange(len(scores)), lengths - 1]
+    total, pairs = 0.0, 0
+    for group in np.unique(groups):
+        fails = np.flatnonzero((groups == group) & failed)
+        succs = np.flatnonzero((groups == group) & ~failed)
+        if not len(fails) or not len(succs):
+            continue
+        fail_max = running[fails[:, None], lengths[succs][None, :] - 1]  # (failures, successes): max_{t <= L_s} U^f
+        succ_max = peak[succs][None, :]
+        total += float((fail_max > succ_max).sum() + 0.5 * (fail_max == succ_max).sum())
+        pairs += fail_max.size
+    return total / pairs if pairs else float("nan")
+
+
+# ---------------------------------------------------------------- bootstrap intervals and paired tests
+
+
+def _take(data, index):
+    if isinstance(data, np.ndarray):
+        return data[index]
+    return [data[i] for i in index]
+
+
+def _strata(failed, groups) -> list[np.ndarray]:
+    """Indices of each stratum: the class, or the (group, class) cell when groups are given."""
+    key = failed.astype(int)
+    if groups is not None:
+        _, codes = np.unique(groups, return_inverse=True)
+        key = 2 * codes.ravel() + key
+    return [np.flatnonzero(key == k) for k in np.unique(key)]
+
+
+def _stratified_bootstrap(statistic, failed, groups, n_boot: int, seed: int) -> np.ndarray:
+    """scipy's bootstrap of ``statistic(index)`` over the strata, resampled independently.
+
+    Each stratum is one of ``scipy.stats.bootstrap``'s samples (resampled with
+    replacement at its own size, independently of the others); a stratum of
+    one rollout is always itself.  Returns the bootstrap distribution, last
+    axis the resamples.
+    """
+    strata = _strata(failed, groups)
+    movable = [s for s in strata if len(s) >= 2]
+    fixed = np.concatenate([s for s in strata if len(s) < 2] + [np.empty(0, dtype=int)])
+
+    def vectorized(*samples, axis=-1):
+        samples = [np.atleast_2d(s) for s in samples]
+        out = [statistic(np.concatenate([fixed, *(s[b] for s in samples)]).astype(int))
+               for b in range(samples[0].shape[0])]
+        return np.moveaxis(np.asarray(out, dtype=float), 0, -1)
+
+    if not movable:  # nothing to resample: every resample is the data itself
+        value = np.asarray(statistic(fixed.astype(int)), dtype=float)
+        return np.repeat(value[..., None], n_boot, axis=-1)
+    with warnings.catch_warnings():  # scipy's message on NaN speaks of BCa; the NaN interval says it
+        warnings.simplefilter("ignore", stats.DegenerateDataWarning)
+        result = stats.bootstrap(tuple(movable), vectorized, n_resamples=n_boot, vectorized=True,
+                                 method="percentile", rng=np.random.default_rng(seed))
+    return result.bootstrap_distribution
+
+
+def _call(metric_fn, data, failed, groups, index):
+    if groups is None:
+        return metric_fn(_take(data, index), failed[index])
+    return metric_fn(_take(data, index), failed[index], groups[index])
+
+
+def _labels(data, failed, groups):
+    failed = np.asarray(failed, dtype=bool).ravel()
+    if len(data) != len(failed):
+        raise ValueError(f"{len(data)} rollouts but {len(failed)} failure labels")
+    if groups is not None:
+        groups = np.asarray(groups).ravel()
+        if len(groups) != len(failed):
+            raise ValueError(f"{len(failed)} rollouts but {len(groups)} groups")
+    return failed, groups
+
+
+def bootstrap_ci(metric_fn, data, failed, groups=None, n_boot: int = 1000, seed: int = 0,
+                 confidence: float = 0.95) -> tuple[float, float, float]:
+    """(estimate, low, high): a metric and its percentile bootstrap interval over rollouts.
+
+    ``metric_fn(data, failed)`` (or ``metric_fn(data, failed, groups)`` when
+    ``groups`` is given) computes the metric from per-rollout ``data`` (U_max
+    values, or traces: anything indexable per rollout) and the failure
+    labels.  The estimate is the metric on all rollouts.  Rollouts are
+    resampled with replacement within strata, each stratum keeping its size:
+    the class (failures, successes), or the (group, class) cell when
+    ``groups`` is given, as the matched AUROC needs (its pairs live within a
+    group).  So both classes, and every group's pairs, are present in every
+    resample.  The interval is the ``(1 - confidence) / 2`` and
+    ``(1 + confidence) / 2`` percentiles (``numpy.quantile``) of the metric
+    over ``n_boot`` resamples drawn by ``scipy.stats.bootstrap`` (one sample
+    per stratum, resampled independently; a stratum of one rollout stays as
+    it is), seeded by ``seed``.  A threshold inside ``metric_fn`` stays fixed: the interval is
+    conditional on the calibration set.  NaN estimate: NaN interval; a metric
+    that is NaN in some resample (a detection time with no flagged failure)
+    gives a NaN interval too.
+
+    Matched AUROC of pre-windowed traces (faster: no window per resample)::
+
+        bootstrap_ci(lambda U, f, g: matched_auroc(U, f, g, window=None), windowed(raw), failed, tasks)
+
+    Example:
+        >>> scores, failed = [0.9, 0.8, 0.7, 0.3, 0.2, 0.1], [1, 1, 1, 0, 0, 0]
+        >>> bootstrap_ci(auroc, scores, failed, n_boot=200)  # separated in every resample
+        (1.0, 1.0, 1.0)
+        >>> est, low, high = bootstrap_ci(auroc, [0.9, 0.2, 0.7, 0.3, 0.8, 0.1], failed, n_boot=200)
+        >>> bool(low <= est <= high), est
+        (True, 0.6666666666666667)
+    """
+    failed, groups = _labels(data, failed, groups)
+    estimate = float(_call(metric_fn, data, failed, groups, np.arange(len(failed))))
+    if math.isnan(estimate):
+        return estimate, float("nan"), float("nan")
+    dist = _stratified_bootstrap(lambda i: _call(metric_fn, data, failed, groups, i), failed, groups, n_boot, seed)
+    if np.isnan(dist).any():
+        return estimate, float("nan"), float("nan")
+    low, high = np.quantile(dist, [(1 - confidence) / 2, (1 + confidence) / 2])
+    return estimate, float(low), float(high)
+
+
+def paired_bootstrap_pvalue(metric_fn, data_a, data_b, failed, groups=None, n_boot: int = 1000,
+                            seed: int = 0) -> float:
+    """One-sided paired bootstrap p-value for "method A's metric > method B's" on the same rollouts.
+
+    ``data_a`` and ``data_b`` are the two methods' per-rollout data (U_max or
+    traces) on the same rollouts, in the same order; ``metric_fn`` as in
+    :func:`bootstrap_ci` (e.g. :func:`auroc`, or :func:`matched_auroc` with
+    ``groups``).  Each resample draws one set of rollout indices (stratified
+    as in :func:`bootstrap_ci`) and computes D* = metric(A) - metric(B) on
+    those same indices, so what the two methods share (the rollouts) cancels.
+    The p-value of H0 "A <= B" against "A > B" is
+    ``(1 + #{D* <= 0}) / (n_boot + 1)``: the share of resamples in which A does
+    not beat B, i.e. the smallest one-sided level at which the percentile
+    bootstrap's lower bound of A - B is above 0, with the +1 that keeps it at
+    or above 1 / (n_boot + 1) (the resolution of ``n_boot`` resamples).  Two
+    identical methods give 1.0 (every D* is 0); NaN when the metric is.
+
+    Example:
+        >>> failed = [1, 1, 1, 0, 0, 0]
+        >>> good, bad = [0.9, 0.8, 0.7, 0.3, 0.2, 0.1], [0.1, 0.2, 0.3, 0.7, 0.8, 0.9]
+        >>> paired_bootstrap_pvalue(auroc, good, bad, failed, n_boot=199)  # A wins every resample: 1 / 200
+        0.005
+        >>> paired_bootstrap_pvalue(auroc, good, good, failed, n_boot=199)  # A = B
+        1.0
+    """
+    failed, groups = _labels(data_a, failed, groups)
+    if len(data_b) != len(failed):
+        raise ValueError(f"{len(data_a)} rollouts for method A but {len(data_b)} for method B")
+
+    def both(index):
+        return [_call(metric_fn, data_a, failed, groups, index), _call(metric_fn, data_b, failed, groups, index)]
+
+    if np.isnan(both(np.arange(len(failed)))).any():
+        return float("nan")
+    dist = _stratified_bootstrap(both, failed, groups, n_boot, seed)
+    diff = dist[0] - dist[1]
+    if np.isnan(diff).any():
+        return float("nan")
+    return float((1 + np.count_nonzero(diff <= 0)) / (n_boot + 1))

@@ -1,6 +1,8 @@
 import math
 
+import numpy as np
 import pytest
+from sklearn.metrics import roc_auc_score
 
 from pfd_gym import metrics
 
@@ -52,3 +54,169 @@ def test_summarize_uses_max_of_traces():
 def test_length_mismatch():
     with pytest.raises(ValueError, match="2 rollout scores but 1"):
         metrics.auroc([0.1, 0.2], [1])
+
+
+# ---------------------------------------------------------------- matched AUROC (docs/method.md, item 10)
+
+
+def test_matched_auroc_hand_computed_on_windowed_traces():
+    # U_t traces (window=None): 2 failures, 2 successes of one task
+    f1, f2 = [0.1, 0.3, 0.2, 0.9], [0.3, 0.4]
+    s1, s2 = [0.2, 0.4, 0.1], [0.4, 0.2, 0.6, 0.1, 0.1]
+    # (f1, s1): L=3, max(0.1, 0.3, 0.2) = 0.3 < 0.4 -> 0
+    # (f1, s2): L=5 > 4, all of f1: 0.9 > 0.6 -> 1
+    # (f2, s1): L=3 > 2, all of f2: 0.4 = 0.4 -> 1/2
+    # (f2, s2): 0.4 < 0.6 -> 0
+    assert metrics.matched_auroc([f1, f2, s1, s2], [1, 1, 0, 0], ["t"] * 4, window=None) == 0.375
+    # order of the rollouts does not matter
+    assert metrics.matched_auroc([s2, f2, s1, f1], [0, 1, 0, 1], ["t"] * 4, window=None) == 0.375
+
+
+def test_matched_auroc_hand_computed_on_raw_traces_with_window():
+    # raw u, window 2 (zero-padded): U_t = (u_{t-1} + u_t) / 2 with u_0 = 0
+    f = [0.0, 2.0, 0.0, 0.0, 8.0]  # U = [0, 1, 1, 0, 4]
+    s_short = [1.0, 1.0]  # U = [0.5, 1]: L=2, failure's max over t<=2 is 1 -> tie, 1/2
+    s_long = [0.0, 0.0, 0.0, 3.0]  # U = [0, 0, 0, 1.5]: L=4, failure's max over t<=4 is 1 < 1.5 -> 0
+    s_zero = [0.0] * 6  # U = 0: L=6 > 5, all of f: 4 > 0 -> 1
+    value = metrics.matched_auroc([f, s_short, s_long, s_zero], [1, 0, 0, 0], [0, 0, 0, 0], window=2)
+    assert value == pytest.approx((0.5 + 0 + 1) / 3)
+
+
+def test_matched_auroc_pairs_stay_within_their_group():
+    # group a: failure 0.9 vs success 0.1 -> 1; group b: failure 0.2 vs successes 0.5, 0.1 -> 0, 1
+    traces = [[0.9], [0.1], [0.2], [0.5], [0.1]]
+    failed = [1, 0, 1, 0, 0]
+    groups = ["a", "a", "b", "b", "b"]
+    assert metrics.matched_auroc(traces, failed, groups, window=None) == pytest.approx(2 / 3)
+    # pooled into one group there are 6 pairs: 0.9 beats all three, 0.2 beats the two 0.1s
+    assert metrics.matched_auroc(traces, failed, ["x"] * 5, window=None) == pytest.approx(5 / 6)
+    # no group holds both classes: no pair
+    assert math.isnan(metrics.matched_auroc([[0.9], [0.1]], [1, 0], ["a", "b"], window=None))
+
+
+def test_matched_auroc_agrees_with_roc_auc_per_success_length():
+    """Independent construction: for successes of one length L in one group, the pairs form an
+    ordinary two-sample problem (failures' max over t<=L against those successes' max), so the
+    matched AUROC is the pair-weighted mean of sklearn's AUROC over (group, L) cells."""
+    rng = np.random.default_rng(3)
+    traces, failed, groups = [], [], []
+    for g in range(3):
+        for _ in range(12):
+            is_fail = rng.random() < 0.5
+            n = int(rng.integers(2, 30)) if not is_fail else int(rng.integers(10, 40))
+            # coarse values so that ties occur
+            traces.append(np.round(rng.random(n) * 4) / 4 + 0.25 * is_fail)
+            failed.append(is_fail)
+            groups.append(g)
+    failed, groups = np.array(failed), np.array(groups)
+    U = [np.array([np.sum(u[max(0, t - 4): t + 1]) / 5 for t in range(len(u))]) for u in traces]  # window 5 by hand
+    weighted, pairs = 0.0, 0
+    for g in range(3):
+        fails = [i for i in range(len(U)) if groups[i] == g and failed[i]]
+        succs = [i for i in range(len(U)) if groups[i] == g and not failed[i]]
+        for L in sorted({len(U[i]) for i in succs}):
+            s_max = [U[i].max() for i in succs if len(U[i]) == L]
+            f_max = [U[i][:L].max() for i in fails]
+            auc = roc_auc_score([1] * len(f_max) + [0] * len(s_max), f_max + s_max)
+            weighted += auc * len(f_max) * len(s_max)
+            pairs += len(f_max) * len(s_max)
+    # the two windows round differently (running sums vs direct sums): compare on the hand windows
+    assert metrics.matched_auroc(U, failed, groups, window=None) == pytest.approx(weighted / pairs)
+    assert metrics.matched_auroc(traces, failed, groups, window=5) == pytest.approx(weighted / pairs, abs=0.02)
+
+
+def test_matched_auroc_refuses_bad_input():
+    with pytest.raises(ValueError, match="2 traces, 1 failure labels and 2 groups"):
+        metrics.matched_auroc([[0.1], [0.2]], [1], [0, 0])
+    with pytest.raises(ValueError, match="no inferences"):
+        metrics.matched_auroc([[], [0.2]], [1, 0], [0, 0])
+    with pytest.raises(ValueError, match="NaN"):
+        metrics.matched_auroc([[float("nan")], [0.2]], [1, 0], [0, 0])
+
+
+# ---------------------------------------------------------------- bootstrap intervals and paired p-values
+
+
+def _scored(n, shift, seed):
+    """n rollouts, half failures, U_max = N(0, 1) + shift for failures."""
+    rng = np.random.default_rng(seed)
+    failed = np.arange(n) % 2 == 1
+    return rng.normal(size=n) + shift * failed, failed
+
+
+def test_bootstrap_interval_contains_the_estimate_and_shrinks_with_more_rollouts():
+    widths = []
+    for n in (40, 400):
+        scores, failed = _scored(n, 1.0, seed=n)
+        est, low, high = metrics.bootstrap_ci(metrics.auroc, scores, failed, n_boot=500, seed=1)
+        assert est == pytest.approx(roc_auc_score(failed, scores))  # the estimate is the full-data AUROC
+        assert low <= est <= high and 0 <= low < high <= 1
+        widths.append(high - low)
+    # the standard error goes as 1/sqrt(n): 10x the rollouts, about a third of the width
+    assert widths[1] < 0.6 * widths[0]
+
+
+def test_bootstrap_resamples_within_class_and_group():
+    failed = np.array([1, 1, 1, 0, 0, 1, 0, 0, 0, 0], dtype=bool)
+    groups = np.array(["a", "a", "a", "a", "a", "b", "b", "b", "b", "b"])
+    data = np.arange(10)
+    # every resample keeps 4 failures; with groups, 3 failures in a and 2 successes in a
+    assert metrics.bootstrap_ci(lambda d, f: f.sum(), data, failed, n_boot=200) == (4.0, 4.0, 4.0)
+    in_a = lambda d, f, g: float(((g == "a") & f).sum() * 10 + ((g == "a") & ~f).sum())
+    assert metrics.bootstrap_ci(in_a, data, failed, groups, n_boot=200) == (32.0, 32.0, 32.0)
+    # ... and does resample: the number of distinct rollouts drops below 10 (the lone failure of b stays)
+    est, low, high = metrics.bootstrap_ci(lambda d, f, g: len(set(d)), data, failed, groups, n_boot=200)
+    assert est == 10 and low < 10 and high <= 10
+    # a stratified resample of one failure of b is always itself
+    only_b = lambda d, f, g: float(d[(g == "b") & f].sum())
+    assert metrics.bootstrap_ci(only_b, data, failed, groups, n_boot=50) == (5.0, 5.0, 5.0)
+
+
+def test_bootstrap_of_the_matched_auroc_with_groups():
+    f1, f2 = [0.1, 0.3, 0.2, 0.9], [0.3, 0.4]
+    s1, s2 = [0.2, 0.4, 0.1], [0.4, 0.2, 0.6, 0.1, 0.1]
+    traces = [f1, f2, s1, s2] * 3
+    failed = [1, 1, 0, 0] * 3
+    groups = ["a"] * 4 + ["b"] * 4 + ["c"] * 4
+    fn = lambda U, f, g: metrics.matched_auroc(U, f, g, window=None)
+    est, low, high = metrics.bootstrap_ci(fn, traces, failed, groups, n_boot=300)
+    assert est == 0.375 and low <= est <= high and low >= 0 and high <= 1 and low < high
+
+
+def test_bootstrap_of_a_one_class_set_is_nan():
+    est, low, high = metrics.bootstrap_ci(metrics.auroc, [0.1, 0.2, 0.3], [0, 0, 0])
+    assert math.isnan(est) and math.isnan(low) and math.isnan(high)
+
+
+def test_paired_pvalue_small_when_a_is_better_and_large_when_equal():
+    scores, failed = _scored(200, 1.5, seed=0)
+    noise = np.random.default_rng(9).normal(size=200)
+    assert metrics.paired_bootstrap_pvalue(metrics.auroc, scores, noise, failed, n_boot=100) < 0.02
+    assert metrics.paired_bootstrap_pvalue(metrics.auroc, noise, scores, failed, n_boot=100) > 0.98
+    assert metrics.paired_bootstrap_pvalue(metrics.auroc, scores, scores, failed, n_boot=100) == 1.0
+    # two equally informative scores on the same rollouts: p is about uniform, 1/2 on average
+    pvalues = []
+    for seed in range(12):
+        rng = np.random.default_rng(100 + seed)
+        failed = np.arange(60) % 2 == 1
+        a, b = rng.normal(size=60) + 0.5 * failed, rng.normal(size=60) + 0.5 * failed
+        pvalues.append(metrics.paired_bootstrap_pvalue(metrics.auroc, a, b, failed, n_boot=100, seed=seed))
+    assert 0.25 < np.mean(pvalues) < 0.75, pvalues
+
+
+def test_paired_pvalue_uses_the_same_resamples_for_both_methods():
+    # B = A + a constant on every rollout: the same ranking, so D* = 0 in every resample when the
+    # indices are shared (independent resamples would give D* of either sign)
+    scores, failed = _scored(50, 0.5, seed=4)
+    assert metrics.paired_bootstrap_pvalue(metrics.auroc, scores, scores + 3.0, failed, n_boot=200) == 1.0
+
+
+def test_paired_pvalue_for_the_matched_auroc():
+    rng = np.random.default_rng(5)
+    failed = np.tile([1, 0], 40).astype(bool)
+    groups = np.repeat(np.arange(4), 20)
+    lengths = np.where(failed, 40, rng.integers(3, 15, size=80))
+    informative = [rng.random(n) + f for n, f in zip(lengths, failed)]
+    null = [rng.random(n) for n in lengths]
+    fn = metrics.matched_auroc
+    assert metrics.paired_bootstrap_pvalue(fn, informative, null, failed, groups, n_boot=300) < 0.01
