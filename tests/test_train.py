@@ -18,7 +18,7 @@ from pfd_gym.policies.tiny_vlm import (
     vlm_reference,
     vlm_text_layers,
 )
-from pfd_gym.train import _cut_record, _summarise, prune_checkpoints
+from pfd_gym.policies.train import _cut_record, _summarise, prune_checkpoints
 
 
 
@@ -55,7 +55,7 @@ def test_broad_vlm_covers_every_mw10_instruction():
 
 def test_broad_smolvla_fits_the_checkpoint_budget():
     from pfd_gym.policies import make_policy_from_config
-    from pfd_gym.train import policy_config
+    from pfd_gym.policies.train import policy_config
 
     config = policy_config("smolvla", vlm="smolvlm_256x8")
     assert config.num_vlm_layers == 8
@@ -112,7 +112,7 @@ def test_train_resume_continues_steps_and_loss_curve(tmp_path):
     )
     common = ["--output-dir", str(run), "--log-freq", "1", "--threads", "1"]
     _run(
-        ["-m", "pfd_gym.train", "smolvla", "--dataset", str(data), "--steps", "4", "--save-freq", "2",
+        ["-m", "pfd_gym.policies.train", "smolvla", "--dataset", str(data), "--steps", "4", "--save-freq", "2",
          "--batch-size", "4", "--num-workers", "0", *common],
         tmp_path,
     )
@@ -122,7 +122,7 @@ def test_train_resume_continues_steps_and_loss_curve(tmp_path):
 
     export = tmp_path / "export"
     _run(
-        ["-m", "pfd_gym.train", "smolvla", "--resume", "--steps", "7", "--save-freq", "3", *common,
+        ["-m", "pfd_gym.policies.train", "smolvla", "--resume", "--steps", "7", "--save-freq", "3", *common,
          "--export", str(export), "--weights-dtype", "float16"],
         tmp_path,
     )
