@@ -107,3 +107,35 @@ def raising_inside(policy):
             yield
     finally:
         handle.remove()
+
+
+# ---- docs/method.md items 6-9 written out with loops: what tests compare the project's functions with
+def window_by_hand(u, window: int = 5) -> list[float]:
+    """U_t = (1/T_w) * sum of the last T_w raw scores, zero-padded at the start."""
+    u = [float(x) for x in u]
+    return [sum(u[max(0, t - window + 1) : t + 1]) / window for t in range(len(u))]
+
+
+def auroc_by_hand(scores, failed) -> float:
+    """P(a failure's score > a success's), ties one half (NaN without both classes)."""
+    pos = [s for s, f in zip(scores, failed) if f]
+    neg = [s for s, f in zip(scores, failed) if not f]
+    if not pos or not neg:
+        return float("nan")
+    return sum((p > n) + 0.5 * (p == n) for p in pos for n in neg) / (len(pos) * len(neg))
+
+
+def alarm_metrics_by_hand(score_traces, failed, threshold: float) -> dict:
+    """TPR, TNR, balanced accuracy of U_max > threshold and the mean detection time of flagged failures."""
+    u_max = [max(t) for t in score_traces]
+    pos = [m for m, f in zip(u_max, failed) if f]
+    neg = [m for m, f in zip(u_max, failed) if not f]
+    tpr = sum(m > threshold for m in pos) / len(pos) if pos else float("nan")
+    tnr = sum(m <= threshold for m in neg) / len(neg) if neg else float("nan")
+    times = []
+    for trace, f in zip(score_traces, failed):
+        hits = [i for i, x in enumerate(trace) if x > threshold]
+        if f and hits:
+            times.append(100 * (hits[0] + 1) / len(trace))
+    return {"tpr": tpr, "tnr": tnr, "balanced_accuracy": (tpr + tnr) / 2,
+            "detection_time": sum(times) / len(times) if times else float("nan")}

@@ -18,9 +18,6 @@ from pfd_gym.bench.config import STRENGTHS, eval_seed, id_seed
 from pfd_gym.bench.jobs import load_shard
 from pfd_gym.bench.report import PAPER, main_table
 from pfd_gym.bench.protocol import Bench
-from pfd_gym.calibration import conformal_threshold
-from pfd_gym.evaluation import max_scores, windowed
-from pfd_gym.metrics import auroc, balanced_accuracy, detection_time, summarize
 from pfd_gym.monitors import MONITORS, score_rollouts
 from pfd_gym.seeds import BENCH_EVAL_SEED_BASE, BENCH_ID_SEED_BASE, SEEDS_PER_TASK
 
@@ -125,23 +122,24 @@ def test_every_rollout_is_recorded_once_and_every_monitor_scores_the_same_inputs
     np.testing.assert_array_equal(again, bench.raw_scores(run, specs["pfd"], "calibration")[0])
 
 
-def test_metrics_are_pfd_gym_metrics_of_the_stored_scores(mini):
+def test_metrics_are_the_method_applied_to_the_stored_scores(mini):
+    """Every stored metric against docs/method.md written out by hand (tests/conftest.py) on the stored raw scores."""
+    import math
+
+    from conftest import alarm_metrics_by_hand, auroc_by_hand, window_by_hand
+
     config, root, results = mini
     bench = _bench(config, root)
     run = bench.runs[0]
     for method, entry in results["policies"][KEY]["methods"].items():
-        cal = windowed(bench.raw_scores(run, entry["spec"], "calibration"), config.window)
-        threshold = conformal_threshold(max_scores(cal), config.alpha)
+        cal = sorted(max(window_by_hand(u, config.window)) for u in bench.raw_scores(run, entry["spec"], "calibration"))
+        threshold = cal[math.ceil((len(cal) + 1) * (1 - config.alpha)) - 1]
         for shift, got in entry["metrics"].items():
-            traces = windowed(bench.raw_scores(run, entry["spec"], shift), config.window)
+            traces = [window_by_hand(u, config.window) for u in bench.raw_scores(run, entry["spec"], shift)]
             failed = [not m.success for m in run.sets[shift]]
-            expected = summarize(traces, failed, threshold)
-            assert got["threshold"] == threshold
-            assert got["auroc"] == pytest.approx(auroc(max_scores(traces), failed), nan_ok=True)
-            assert got["balanced_accuracy"] == pytest.approx(
-                balanced_accuracy(max_scores(traces), failed, threshold)[0], nan_ok=True)
-            assert got["detection_time"] == pytest.approx(detection_time(traces, failed, threshold), nan_ok=True)
-            for k, v in expected.items():
+            assert got["threshold"] == pytest.approx(threshold, rel=1e-12)
+            assert got["auroc"] == pytest.approx(auroc_by_hand([max(t) for t in traces], failed), nan_ok=True)
+            for k, v in alarm_metrics_by_hand(traces, failed, threshold).items():
                 assert got[k] == pytest.approx(v, nan_ok=True), (method, shift, k)
     # averages: the mean over the shifted sets
     pfd = results["policies"][KEY]["methods"]["pfd"]
@@ -249,27 +247,31 @@ def test_too_few_calibration_rollouts_are_refused_naming_the_minimum():
     BenchConfig(cal_per_task=5).validate(num_tasks=4)
 
 
-def test_table_marks_best_and_second_and_the_parenthesis_rule():
-    def row(a, b, d, tpr=0.8, tnr=0.8):
-        return {"auroc": a, "balanced_accuracy": b, "detection_time": d, "tpr": tpr, "tnr": tnr}
+def test_table_marks_best_and_second_and_the_parenthesis_rule_and_never_ranks_a_control():
+    def row(a, m, b, d, tpr=0.8, tnr=0.8):
+        return {"auroc": a, "matched_auroc": m, "balanced_accuracy": b, "detection_time": d, "tpr": tpr, "tnr": tnr}
+
+    def avg(a, m, b, d):
+        return {"auroc": a, "matched_auroc": m, "balanced_accuracy": b, "detection_time": d}
 
     run = {
         "shifts": ["pos"],
         "methods": {
-            "pfd": {"metrics": {"pos": row(0.9, 0.8, 40.0)}, "average": {"auroc": 0.9, "balanced_accuracy": 0.8,
-                                                                          "detection_time": 40.0}},
-            "sampling": {"metrics": {"pos": row(0.8, 0.7, 30.0, tpr=0.3)},
-                         "average": {"auroc": 0.8, "balanced_accuracy": 0.7, "detection_time": float("nan")}},
-            "rnd": {"metrics": {"pos": row(0.7, 0.75, 50.0)},
-                    "average": {"auroc": 0.7, "balanced_accuracy": 0.75, "detection_time": 50.0}},
+            "pfd": {"metrics": {"pos": row(0.9, 0.6, 0.8, 40.0)}, "average": avg(0.9, 0.6, 0.8, 40.0)},
+            "sampling": {"metrics": {"pos": row(0.8, 0.55, 0.7, 30.0, tpr=0.3)},
+                         "average": avg(0.8, 0.55, 0.7, float("nan"))},
+            "rnd": {"metrics": {"pos": row(0.7, 0.65, 0.75, 50.0)}, "average": avg(0.7, 0.65, 0.75, 50.0)},
         },
+        "controls": {"length": {"metrics": {"pos": row(1.0, 0.5, 0.9, 10.0)}, "average": avg(1.0, 0.5, 0.9, 10.0)}},
         "not_applicable": {"ace": "deterministic"},
     }
     lines = main_table(run, ["pfd", "sampling", "ace", "rnd"]).splitlines()
-    assert lines[2].startswith("| PFD | **0.900** | **0.800** | **40.00** |")
-    assert lines[3].startswith("| Sampling | <u>0.800</u> | 0.700 | (30.00) |")  # TPR < 0.4: parentheses, no mark
+    assert lines[0].startswith("| method | pos AUROC | pos matched | pos Bal.Acc. | pos Det.T. | Avg AUROC |")
+    assert lines[2].startswith("| PFD | **0.900** | <u>0.600</u> | **0.800** | **40.00** |")
+    assert lines[3].startswith("| Sampling | <u>0.800</u> | 0.550 | 0.700 | (30.00) |")  # TPR < 0.4: no mark
     assert lines[4].startswith("| ACE | n/a |")
-    assert lines[5].startswith("| RND | 0.700 | <u>0.750</u> | <u>50.00</u> |")
+    assert lines[5].startswith("| RND | 0.700 | **0.650** | <u>0.750</u> | <u>50.00</u> |")
+    assert lines[6].startswith("| *length* (control) | 1.000 | 0.500 | 0.900 | 10.00 |")  # better, never marked
     assert PAPER["average"]["pfd"]["auroc"] == 0.866
 
 
@@ -346,3 +348,20 @@ def test_sigma_sweep_labels_fall_back_to_a_per_task_deadline():
     # every rollout of the same length: one class only, no sweep
     run.sets["none"] = [Member(a, s, True, 5) for s in range(3)]
     assert bench.sweep_labels(run) is None
+
+
+def test_every_table_carries_the_controls_through_the_same_path(mini):
+    """`length` scores a rollout by its number of inferences, `null` is i.i.d.; both get the matched AUROC."""
+    from conftest import auroc_by_hand
+
+    config, root, results = mini
+    run = _bench(config, root).runs[0]
+    controls = results["policies"][KEY]["controls"]
+    for shift, got in controls["length"]["metrics"].items():
+        members = run.sets[shift]
+        failed = [not m.success for m in members]
+        assert got["auroc"] == pytest.approx(auroc_by_hand([m.inferences for m in members], failed), nan_ok=True)
+        assert "matched_auroc" in got and "matched_auroc" in results["policies"][KEY]["methods"]["pfd"]["metrics"][shift]
+        low, high = controls["null"]["metrics"][shift]["auroc_range"]
+        assert low is None or low <= controls["null"]["metrics"][shift]["auroc"] <= high
+    assert "*length* (control)" in main_table(results["policies"][KEY], list(results["config"]["methods"]))

@@ -11,8 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from pfd_gym import metrics
-from pfd_gym.evaluation import windowed
+from conftest import alarm_metrics_by_hand, auroc_by_hand, window_by_hand
 
 LEROBOT_EVAL = shutil.which("lerobot-eval", path=str(Path(sys.executable).parent))
 
@@ -61,10 +60,10 @@ def test_monitor_pfd_adds_a_section_that_agrees_with_the_saved_traces(checkpoint
     raw = [e["monitors"]["pfd"]["raw"] for e in traces["episodes"]]
     assert all(len(r) == 2 and min(r) > 0 for r in raw)  # 12 steps, chunks of 10: two inferences
     failed = [not e["success"] for e in traces["episodes"]]
-    expected_auroc = metrics.auroc([max(t) for t in windowed(raw, 5)], failed)
-    assert (section["auroc"] is None and np.isnan(expected_auroc)) or section["auroc"] == expected_auroc
+    expected_auroc = auroc_by_hand([max(window_by_hand(r)) for r in raw], failed)
+    assert (section["auroc"] is None and np.isnan(expected_auroc)) or section["auroc"] == pytest.approx(expected_auroc)
     for e, r in zip(traces["episodes"], raw):
-        np.testing.assert_allclose(e["monitors"]["pfd"]["score"], windowed([r], 5)[0])
+        np.testing.assert_allclose(e["monitors"]["pfd"]["score"], window_by_hand(r))
     assert (out / "monitor_scores.png").stat().st_size > 1000
     # the successes the monitor section counts are lerobot's own
     assert section["num_successes"] == sum(info["per_task"][0]["metrics"]["successes"])
@@ -89,7 +88,7 @@ def test_several_monitors_score_the_same_episodes_and_a_threshold_gives_every_me
     traces2 = json.loads((out2 / "monitor_traces.json").read_text())
     scores = [e["monitors"]["pfd"]["score"] for e in traces2["episodes"]]
     failed = [not e["success"] for e in traces2["episodes"]]
-    expected = metrics.summarize(scores, failed, threshold)
+    expected = alarm_metrics_by_hand(scores, failed, threshold)
     for key in ("tpr", "tnr", "balanced_accuracy", "detection_time"):
         want = expected[key]
         assert (section[key] is None and np.isnan(want)) or section[key] == pytest.approx(want), key

@@ -90,6 +90,7 @@ class BenchConfig:
     eval_seed_base: int = BENCH_EVAL_SEED_BASE
     label_rule: str = "env"
     num_curves: int = 3  # failure score curves in the figure
+    null_draws: int = 200  # draws of the i.i.d. `null` control, averaged
     figures: bool = True
     threads: int = 1  # torch threads per job (part of the result: keep it fixed)
     score_batch: int = 32

@@ -194,7 +194,32 @@ class Bench:
             members = run.sets[shift]
             raw = self.raw_scores(run, spec, shift)
             failed = [not m.success for m in members]
-            out[shift] = calibrate_and_evaluate(cal, raw, failed, alpha=self.config.alpha, window=self.config.window)
+            out[shift] = calibrate_and_evaluate(cal, raw, failed, alpha=self.config.alpha, window=self.config.window,
+                                                groups=[m.shard.task for m in members])
+        return out
+
+    def controls(self, run: PolicyRun, spec: dict, shifts: list[str]) -> dict[str, dict[str, dict]]:
+        """The `length` and `null` rows (docs/method.md item 10) on the rollouts of ``spec``, same path.
+
+        ``null`` is the mean over ``config.null_draws`` draws of an i.i.d. score, with the 2.5 / 97.5
+        percentiles of its AUROC and matched AUROC across draws.
+        """
+        from ..controls import evaluate_with_controls
+
+        cal = self.raw_scores(run, spec, "calibration")
+        out: dict[str, dict[str, dict]] = {"length": {}, "null": {}}
+        for shift in shifts:
+            members = run.sets[shift]
+            rows = evaluate_with_controls(
+                cal, self.raw_scores(run, spec, shift), [not m.success for m in members],
+                groups=[m.shard.task for m in members], alpha=self.config.alpha, window=self.config.window,
+                draws=self.config.null_draws, seed=0,
+            )
+            out["length"][shift] = rows["length"]
+            null = dict(rows["null"]["mean"])
+            for key in ("auroc", "matched_auroc"):
+                null[f"{key}_range"] = [rows["null"]["low"].get(key), rows["null"]["high"].get(key)]
+            out["null"][shift] = null
         return out
 
     # ------------------------------------------------------------------ per policy
@@ -288,6 +313,9 @@ class Bench:
             "stochastic": run.stochastic, "fingerprint": run.fingerprint, "image_size": run.image_size,
             "sigma": sigma, "sigma_selection": sigma_info,
             "methods": {m: {"spec": spec, "metrics": self.metrics(run, spec, shifts)} for m, spec in main.items()},
+            # the controls need only the rollouts' lengths and outcomes: those of PFD's scores
+            "controls": {name: {"metrics": per_shift}
+                         for name, per_shift in self.controls(run, main["pfd"], shifts).items()},
             "not_applicable": {m: "deterministic policy: every sample would be the same chunk"
                                for m in cfg.methods if not self.applicable(run, m)},
             "k_ablation": {m: {str(k): {s: v["auroc"] for s, v in self.metrics(run, spec, shifted).items()}

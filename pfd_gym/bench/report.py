@@ -44,6 +44,7 @@ def average(metrics: dict[str, dict], shifts) -> dict[str, float]:
     dts = [r["detection_time"] for r in rows if detection_time_is_reportable(r["tpr"], r["tnr"])]
     return {
         "auroc": _nanmean(r["auroc"] for r in rows),
+        "matched_auroc": _nanmean(r.get("matched_auroc", float("nan")) for r in rows),
         "balanced_accuracy": _nanmean(r["balanced_accuracy"] for r in rows),
         "detection_time": _nanmean(dts),
         "detection_time_shifts": len([d for d in dts if not math.isnan(d)]),
@@ -56,7 +57,7 @@ def assemble(results: dict) -> dict:
     for run in results["policies"].values():
         shifts = [s for s in SHIFTED if any(s in m["metrics"] for m in run["methods"].values())]
         run["shifts"] = shifts
-        for method in run["methods"].values():
+        for method in [*run["methods"].values(), *run.get("controls", {}).values()]:
             method["average"] = average(method["metrics"], shifts)
         for per_shift in run.get("sigma_sensitivity", {}).values():
             per_shift["average"] = _nanmean(per_shift.get(s, float("nan")) for s in shifts)
@@ -110,30 +111,54 @@ def _label(method: str) -> dict:
     return {"text": METHOD_LABELS.get(method, method), "rank_value": None}
 
 
+CONTROL_LABELS = {"length": "*length* (control)", "null": "*null* (control)"}
+
+
 def main_table(run: dict, methods: list[str]) -> str:
-    """Per shift AUROC / Bal. Acc. / Det. Time for every method, then the averages."""
+    """Per shift AUROC / matched AUROC / Bal. Acc. / Det. Time for every method and both controls, then the averages.
+
+    The controls are never ranked: a method is worth reading only where it beats them.
+    """
     shifts = run["shifts"]
     header = ["method"]
     for s in shifts:
-        header += [f"{s} AUROC", f"{s} Bal.Acc.", f"{s} Det.T."]
-    header += ["Avg AUROC", "Avg Bal.Acc.", "Avg Det.T."]
-    directions: list[bool | None] = [None] + [True, True, False] * (len(shifts) + 1)
+        header += [f"{s} AUROC", f"{s} matched", f"{s} Bal.Acc.", f"{s} Det.T."]
+    header += ["Avg AUROC", "Avg matched", "Avg Bal.Acc.", "Avg Det.T."]
+    directions: list[bool | None] = [None] + [True, True, True, False] * (len(shifts) + 1)
+
+    def cells(m: dict, rankable: bool) -> list[dict]:
+        row = []
+        for s in shifts:
+            r = m["metrics"][s]
+            dt = _dt_cell(r)
+            row += [_cell(r["auroc"], rankable=rankable), _cell(r.get("matched_auroc"), rankable=rankable),
+                    _cell(r["balanced_accuracy"], rankable=rankable), dt if rankable else {**dt, "rank_value": None}]
+        a = m["average"]
+        return row + [_cell(a["auroc"], rankable=rankable), _cell(a.get("matched_auroc"), rankable=rankable),
+                      _cell(a["balanced_accuracy"], rankable=rankable), _cell(a["detection_time"], 2, rankable)]
+
     rows = []
     for method in methods:
         if method in run.get("not_applicable", {}):
-            rows.append([_label(method)] + [{"text": "n/a", "rank_value": None}] * (3 * len(shifts) + 3))
+            rows.append([_label(method)] + [{"text": "n/a", "rank_value": None}] * (4 * len(shifts) + 4))
             continue
         if method not in run["methods"]:
             continue
-        m = run["methods"][method]
-        row = [_label(method)]
-        for s in shifts:
-            r = m["metrics"][s]
-            row += [_cell(r["auroc"]), _cell(r["balanced_accuracy"]), _dt_cell(r)]
-        a = m["average"]
-        row += [_cell(a["auroc"]), _cell(a["balanced_accuracy"]), _cell(a["detection_time"], 2)]
-        rows.append(row)
+        rows.append([_label(method)] + cells(run["methods"][method], rankable=True))
+    for name, control in run.get("controls", {}).items():
+        rows.append([{"text": CONTROL_LABELS.get(name, name), "rank_value": None}] + cells(control, rankable=False))
     return _table(header, rows, directions)
+
+
+def null_ranges(run: dict) -> str:
+    """One line: the 95% range of the null control's AUROC and matched AUROC per shift."""
+    null = run.get("controls", {}).get("null", {}).get("metrics", {})
+    parts = []
+    for s in run["shifts"]:
+        r = null.get(s, {})
+        a, m = r.get("auroc_range", [None, None]), r.get("matched_auroc_range", [None, None])
+        parts.append(f"`{s}` AUROC {_fmt(a[0])}-{_fmt(a[1])}, matched {_fmt(m[0])}-{_fmt(m[1])}")
+    return "95% range of the null control across its draws: " + "; ".join(parts) + "." if parts else ""
 
 
 def none_table(run: dict, methods: list[str]) -> str | None:
@@ -265,7 +290,13 @@ def markdown(results: dict, command: str | None = None) -> str:
         "",
         "Bold: best, underlined: second (by the shown value); detection time (% of the episode's inferences at "
         "the first alarm, lower is earlier) in parentheses and left out of the average when TPR < 0.4 or "
-        "TNR < 0.4; n/a: the method does not apply (Sampling and ACE need a stochastic policy).",
+        "TNR < 0.4; n/a: the method does not apply (Sampling and ACE need a stochastic policy). "
+        "*matched*: the length-controlled AUROC (docs/method.md item 10: each failure against each success of "
+        "the same task over the success's length; 0.5 for any score without information about the outcome). "
+        "The two control rows go through the same window, threshold and metrics: *length* scores a rollout by "
+        "its number of inferences, *null* is an i.i.d. score (mean of "
+        f"{cfg.get('null_draws', 200)} draws); they are never ranked. A method carries information beyond "
+        "episode length only where it beats both.",
         "",
     ]
     for key, run in results["policies"].items():
@@ -273,7 +304,7 @@ def markdown(results: dict, command: str | None = None) -> str:
         out += [f"## {key}", "",
                 f"Policy `{run['policy']}` ({run['policy_type']}), suite `{run['suite']}` "
                 f"({', '.join(run['tasks'])}); PFD sigma = {run['sigma']:g} ({sel['rule']}).", ""]
-        out += ["### Failure detection under shift", "", main_table(run, methods), ""]
+        out += ["### Failure detection under shift", "", main_table(run, methods), "", null_ranges(run), ""]
         t = none_table(run, methods)
         if t:
             out += ["### In-distribution (natural failures; sigma is chosen here; not in the averages)", "", t, ""]
