@@ -365,3 +365,25 @@ def test_every_table_carries_the_controls_through_the_same_path(mini):
         low, high = controls["null"]["metrics"][shift]["auroc_range"]
         assert low is None or low <= controls["null"]["metrics"][shift]["auroc"] <= high
     assert "*length* (control)" in main_table(results["policies"][KEY], list(results["config"]["methods"]))
+
+
+def test_the_held_out_false_alarm_rate_counts_in_distribution_successes_above_the_threshold(mini):
+    import math
+
+    from conftest import window_by_hand
+
+    config, root, results = mini
+    if "none" not in config.shifts:
+        pytest.skip("the miniature benchmark has no in-distribution evaluation set")
+    run = _bench(config, root).runs[0]
+    for method, entry in results["policies"][KEY]["methods"].items():
+        fa = entry.get("false_alarm")
+        held = [u for u, m in zip(_bench(config, root).raw_scores(run, entry["spec"], "none"), run.sets["none"])
+                if m.success]
+        if not held:
+            assert fa is None
+            continue
+        cal = sorted(max(window_by_hand(u, config.window)) for u in _bench(config, root).raw_scores(run, entry["spec"], "calibration"))
+        threshold = cal[math.ceil((len(cal) + 1) * (1 - config.alpha)) - 1]
+        flagged = sum(max(window_by_hand(u, config.window)) > threshold for u in held)
+        assert (fa["flagged"], fa["num_rollouts"]) == (flagged, len(held)) and fa["low"] <= fa["rate"] <= fa["high"]

@@ -198,6 +198,16 @@ class Bench:
                                                 groups=[m.shard.task for m in members])
         return out
 
+    def false_alarm(self, run: PolicyRun, spec: dict) -> dict | None:
+        """The conformal false-alarm rate on the in-distribution evaluation set's successes (held out from calibration)."""
+        from ..evaluation import heldout_false_alarm_rate
+
+        held = [u for u, m in zip(self.raw_scores(run, spec, "none"), run.sets["none"]) if m.success]
+        if not held:
+            return None
+        return heldout_false_alarm_rate(self.raw_scores(run, spec, "calibration"), held,
+                                        alpha=self.config.alpha, window=self.config.window)
+
     def controls(self, run: PolicyRun, spec: dict, shifts: list[str]) -> dict[str, dict[str, dict]]:
         """The `length` and `null` rows (docs/method.md item 10) on the rollouts of ``spec``, same path.
 
@@ -322,6 +332,9 @@ class Bench:
                                for (mm, k), spec in ablation.items() if mm == m} for m in ablation_methods},
             "sets": describe_sets(cfg, run),
         }
+        if "none" in shifts:
+            for name, spec in main.items():
+                result["methods"][name]["false_alarm"] = self.false_alarm(run, spec)
         if cfg.sigma_sensitivity:
             grid = cfg.grid_for(run.type)
             specs = [self.spec(run, "pfd", sigma=s) for s in grid]

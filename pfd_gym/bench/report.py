@@ -161,6 +161,19 @@ def null_ranges(run: dict) -> str:
     return "95% range of the null control across its draws: " + "; ".join(parts) + "." if parts else ""
 
 
+def false_alarm_table(run: dict, methods: list[str]) -> str | None:
+    """Per method: the share of held-out in-distribution successes the conformal threshold flags, with its 95% interval."""
+    rows = [(m, run["methods"][m].get("false_alarm")) for m in methods if m in run["methods"]]
+    rows = [(m, fa) for m, fa in rows if fa]
+    if not rows:
+        return None
+    lines = ["| method | flagged / held-out successes | rate | 95% interval | alpha |", "|---|---|---|---|---|"]
+    for m, fa in rows:
+        lines.append(f"| {METHOD_LABELS.get(m, m)} | {fa['flagged']} / {fa['num_rollouts']} | {fa['rate']:.3f} "
+                     f"| {fa['low']:.3f}-{fa['high']:.3f} | {fa['alpha']:g} |")
+    return "\n".join(lines)
+
+
 def none_table(run: dict, methods: list[str]) -> str | None:
     if not any("none" in m["metrics"] for m in run["methods"].values()):
         return None
@@ -308,6 +321,10 @@ def markdown(results: dict, command: str | None = None) -> str:
         t = none_table(run, methods)
         if t:
             out += ["### In-distribution (natural failures; sigma is chosen here; not in the averages)", "", t, ""]
+        t = false_alarm_table(run, methods)
+        if t:
+            out += ["### Conformal false alarms on held-out in-distribution successes (at most alpha up to "
+                    "sampling error)", "", t, ""]
         out += ["### Sets", "", sets_table(run), ""]
         t = k_table(run)
         if t:
