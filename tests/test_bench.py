@@ -387,3 +387,15 @@ def test_the_held_out_false_alarm_rate_counts_in_distribution_successes_above_th
         threshold = cal[math.ceil((len(cal) + 1) * (1 - config.alpha)) - 1]
         flagged = sum(max(window_by_hand(u, config.window)) > threshold for u in held)
         assert (fa["flagged"], fa["num_rollouts"]) == (flagged, len(held)) and fa["low"] <= fa["rate"] <= fa["high"]
+
+
+def test_every_auroc_has_a_bootstrap_interval_and_pfd_a_paired_p_value_against_each_method(mini):
+    config, root, results = mini
+    run = results["policies"][KEY]
+    for method, entry in run["methods"].items():
+        for shift, r in entry["metrics"].items():
+            for key in ("auroc", "matched_auroc"):
+                lo, hi = r[f"{key}_ci"]
+                assert (lo is None or math.isnan(lo)) or lo <= r[key] <= hi, (method, shift, key)
+    assert set(run["pfd_beats"]) == set(run["methods"]) - {"pfd"}
+    assert all(0 < p <= 1 for per in run["pfd_beats"].values() for p in per.values() if not math.isnan(p))

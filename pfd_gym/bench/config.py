@@ -91,6 +91,7 @@ class BenchConfig:
     label_rule: str = "env"
     num_curves: int = 3  # failure score curves in the figure
     null_draws: int = 200  # draws of the i.i.d. `null` control, averaged
+    n_boot: int = 1000  # bootstrap resamples of every interval and paired p-value
     figures: bool = True
     threads: int = 1  # torch threads per job (part of the result: keep it fixed)
     score_batch: int = 32

@@ -194,8 +194,41 @@ class Bench:
             members = run.sets[shift]
             raw = self.raw_scores(run, spec, shift)
             failed = [not m.success for m in members]
+            groups = [m.shard.task for m in members]
             out[shift] = calibrate_and_evaluate(cal, raw, failed, alpha=self.config.alpha, window=self.config.window,
-                                                groups=[m.shard.task for m in members])
+                                                groups=groups)
+            out[shift].update(self.intervals(raw, failed, groups))
+        return out
+
+    def intervals(self, raw: list, failed: list[bool], groups: list[str]) -> dict:
+        """95% bootstrap intervals of the AUROC and the matched AUROC (rollouts resampled within class and task)."""
+        from ..evaluation import max_scores, windowed
+        from ..metrics import auroc, bootstrap_ci, matched_auroc
+
+        U = windowed(raw, self.config.window)
+        n = self.config.n_boot
+        _, a_lo, a_hi = bootstrap_ci(auroc, max_scores(U), failed, n_boot=n, seed=0)
+        _, m_lo, m_hi = bootstrap_ci(lambda u, f, g: matched_auroc(u, f, g, window=None), U, failed, groups,
+                                     n_boot=n, seed=0)
+        return {"auroc_ci": [a_lo, a_hi], "matched_auroc_ci": [m_lo, m_hi]}
+
+    def pfd_beats(self, run: PolicyRun, main: dict[str, dict], shifts: list[str]) -> dict[str, dict[str, float]]:
+        """One-sided paired bootstrap p-values of "PFD's matched AUROC > method X's" on the same rollouts."""
+        from ..evaluation import windowed
+        from ..metrics import matched_auroc, paired_bootstrap_pvalue
+
+        out: dict[str, dict[str, float]] = {}
+        for shift in [s for s in shifts if s != "none"]:
+            members = run.sets[shift]
+            failed, groups = [not m.success for m in members], [m.shard.task for m in members]
+            ours = windowed(self.raw_scores(run, main["pfd"], shift), self.config.window)
+            for name, spec in main.items():
+                if name == "pfd":
+                    continue
+                theirs = windowed(self.raw_scores(run, spec, shift), self.config.window)
+                out.setdefault(name, {})[shift] = paired_bootstrap_pvalue(
+                    lambda u, f, g: matched_auroc(u, f, g, window=None), ours, theirs, failed, groups,
+                    n_boot=self.config.n_boot, seed=0)
         return out
 
     def false_alarm(self, run: PolicyRun, spec: dict) -> dict | None:
@@ -332,6 +365,8 @@ class Bench:
                                for (mm, k), spec in ablation.items() if mm == m} for m in ablation_methods},
             "sets": describe_sets(cfg, run),
         }
+        if "pfd" in main:
+            result["pfd_beats"] = self.pfd_beats(run, main, shifts)
         if "none" in shifts:
             for name, spec in main.items():
                 result["methods"][name]["false_alarm"] = self.false_alarm(run, spec)

@@ -161,6 +161,29 @@ def null_ranges(run: dict) -> str:
     return "95% range of the null control across its draws: " + "; ".join(parts) + "." if parts else ""
 
 
+def interval_table(run: dict, methods: list[str]) -> str:
+    """Per method and shift: AUROC and matched AUROC with their 95% bootstrap intervals, and p(PFD > method)."""
+    shifts = [s for s in run["shifts"]]
+    header = ["method"] + [f"{s} {k}" for s in shifts for k in ("AUROC [95%]", "matched [95%]", "p(PFD > it)")]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+
+    def ci(r, key):
+        lo, hi = r.get(f"{key}_ci", [None, None])
+        return f"{_fmt(r.get(key))} [{_fmt(lo)}, {_fmt(hi)}]"
+
+    beats = run.get("pfd_beats", {})
+    for m in methods:
+        if m not in run["methods"]:
+            continue
+        cells = []
+        for s in shifts:
+            r = run["methods"][m]["metrics"][s]
+            p = beats.get(m, {}).get(s)
+            cells += [ci(r, "auroc"), ci(r, "matched_auroc"), "" if p is None else _fmt(p)]
+        lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def false_alarm_table(run: dict, methods: list[str]) -> str | None:
     """Per method: the share of held-out in-distribution successes the conformal threshold flags, with its 95% interval."""
     rows = [(m, run["methods"][m].get("false_alarm")) for m in methods if m in run["methods"]]
@@ -318,6 +341,11 @@ def markdown(results: dict, command: str | None = None) -> str:
                 f"Policy `{run['policy']}` ({run['policy_type']}), suite `{run['suite']}` "
                 f"({', '.join(run['tasks'])}); PFD sigma = {run['sigma']:g} ({sel['rule']}).", ""]
         out += ["### Failure detection under shift", "", main_table(run, methods), "", null_ranges(run), ""]
+        out += ["### 95% bootstrap intervals, and paired p-values of PFD's matched AUROC above each method's", "",
+                f"Rollouts resampled with replacement within class (and within task for the matched AUROC), "
+                f"{cfg.get('n_boot', 1000)} resamples; the threshold stays fixed. p(PFD > it): one-sided paired "
+                "bootstrap p-value on the same resampled rollouts (small: PFD's matched AUROC is higher).", "",
+                interval_table(run, methods), ""]
         t = none_table(run, methods)
         if t:
             out += ["### In-distribution (natural failures; sigma is chosen here; not in the averages)", "", t, ""]
