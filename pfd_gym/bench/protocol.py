@@ -185,7 +185,8 @@ class Bench:
                 lookup[job.params["shard"], int(seed)] = trace
         return [np.asarray(lookup[m.shard.rel, m.seed], dtype=float) for m in run.sets[set_name]]
 
-    def metrics(self, run: PolicyRun, spec: dict, shifts: list[str]) -> dict[str, dict]:
+    def metrics(self, run: PolicyRun, spec: dict, shifts: list[str], intervals: bool = False) -> dict[str, dict]:
+        """The metrics of ``spec`` per shift; with ``intervals``, also their bootstrap intervals (main table only)."""
         from ..evaluation import calibrate_and_evaluate
 
         cal = self.raw_scores(run, spec, "calibration")
@@ -197,7 +198,8 @@ class Bench:
             groups = [m.shard.task for m in members]
             out[shift] = calibrate_and_evaluate(cal, raw, failed, alpha=self.config.alpha, window=self.config.window,
                                                 groups=groups)
-            out[shift].update(self.intervals(raw, failed, groups))
+            if intervals:
+                out[shift].update(self.intervals(raw, failed, groups))
         return out
 
     def intervals(self, raw: list, failed: list[bool], groups: list[str]) -> dict:
@@ -355,7 +357,8 @@ class Bench:
             "policy": run.name, "suite": run.suite, "tasks": run.tasks, "policy_type": run.type,
             "stochastic": run.stochastic, "fingerprint": run.fingerprint, "image_size": run.image_size,
             "sigma": sigma, "sigma_selection": sigma_info,
-            "methods": {m: {"spec": spec, "metrics": self.metrics(run, spec, shifts)} for m, spec in main.items()},
+            "methods": {m: {"spec": spec, "metrics": self.metrics(run, spec, shifts, intervals=True)}
+                        for m, spec in main.items()},
             # the controls need only the rollouts' lengths and outcomes: those of PFD's scores
             "controls": {name: {"metrics": per_shift}
                          for name, per_shift in self.controls(run, main["pfd"], shifts).items()},

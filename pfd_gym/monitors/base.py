@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import weakref
 from abc import ABC, abstractmethod
 from typing import Any
 
@@ -16,7 +17,8 @@ from ..perturb.adapters import batch_size
 from ..perturb.policy_types import adapter_for, policy_type
 
 
-_FINGERPRINTS: dict[int, tuple[tuple, str]] = {}
+# per module: (what its state dict was when hashed, the hash); weak, so a freed module's entry goes with it
+_FINGERPRINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
 
 def weights_fingerprint(module: nn.Module) -> str:
@@ -28,7 +30,7 @@ def weights_fingerprint(module: nn.Module) -> str:
     """
     state = module.state_dict(keep_vars=True)
     key = tuple((name, t.data_ptr(), t._version) for name, t in state.items())
-    cached = _FINGERPRINTS.get(id(module))
+    cached = _FINGERPRINTS.get(module)
     if cached is not None and cached[0] == key:
         return cached[1]
     digest = hashlib.blake2b(digest_size=12)
@@ -37,7 +39,7 @@ def weights_fingerprint(module: nn.Module) -> str:
         if t.device.type != "meta":
             digest.update(t.detach().reshape(-1).contiguous().view(torch.uint8).cpu().numpy().tobytes())
     value = digest.hexdigest()
-    _FINGERPRINTS[id(module)] = (key, value)
+    _FINGERPRINTS[module] = (key, value)
     return value
 
 
@@ -76,11 +78,13 @@ class Monitor(BaseEstimator, ABC):
         self._episodes: list[int] | None = None
         self._next_episode = 0
 
+    @staticmethod
+    def _is_fitted_name(name: str) -> bool:
+        return name.endswith("_") and not name.startswith("_")
+
     def __sklearn_is_fitted__(self) -> bool:
         # A monitor without a reference set needs no fit.
-        return not self.requires_reference or any(
-            k.endswith("_") and not k.startswith("_") for k in vars(self)
-        )
+        return not self.requires_reference or any(self._is_fitted_name(k) for k in vars(self))
 
     def check_is_fitted(self) -> None:
         """Raise scikit-learn's ``NotFittedError`` (a ``ValueError``) before ``fit(reference)``."""
@@ -175,7 +179,7 @@ class Monitor(BaseEstimator, ABC):
     def fitted_state(self) -> dict[str, Any]:
         """What ``fit`` learned (the attributes ending with ``_``), to store and load elsewhere."""
         self.check_is_fitted()
-        return {k: v for k, v in vars(self).items() if k.endswith("_") and not k.startswith("_")}
+        return {k: v for k, v in vars(self).items() if self._is_fitted_name(k)}
 
     def load_fitted_state(self, state: dict[str, Any]) -> "Monitor":
         """Set what another ``fit`` of the same monitor learned; refused for other weights."""
@@ -187,7 +191,7 @@ class Monitor(BaseEstimator, ABC):
                 f"{fitted_on}, this policy {current}); fit it again on this checkpoint's reference rollouts"
             )
         for key, value in state.items():
-            if not key.endswith("_") or key.startswith("_"):
+            if not self._is_fitted_name(key):
                 raise ValueError(f"{key!r} is not fitted state (fitted attributes end with '_')")
             setattr(self, key, value)
         return self
