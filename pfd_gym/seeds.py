@@ -15,7 +15,10 @@ share a scene:
   calibration and ``none`` sets): from ``BENCH_ID_SEED_BASE`` = 2,000,000,
   1,000 per task;
 - the benchmark's evaluation sets (the same seeds under every shift): from
-  ``BENCH_EVAL_SEED_BASE`` = 3,000,000, 1,000 per task.
+  ``BENCH_EVAL_SEED_BASE`` = 3,000,000, 1,000 per task;
+- monitored data collection (`pfd_gym.data.collect`, ``pfd-collect``, its
+  ``--first-seed`` default): from ``COLLECT_SEED_BASE`` = 4,000,000, 1,000
+  per task.
 
 A number here changes the scenes behind every published number (the
 demonstrations the reference policies learnt from, the success table,
@@ -37,10 +40,13 @@ SUCCESS_SEED_BASE = 1_000_000
 BENCH_ID_SEED_BASE = 2_000_000
 #: First seed of the benchmark's evaluation sets (`BenchConfig.eval_seed_base` default).
 BENCH_EVAL_SEED_BASE = 3_000_000
+#: First seed of monitored data collection (pfd-collect; its ``--first-seed`` default).
+COLLECT_SEED_BASE = 4_000_000
 
 __all__ = [
     "BENCH_EVAL_SEED_BASE",
     "BENCH_ID_SEED_BASE",
+    "COLLECT_SEED_BASE",
     "DEMO_SEEDS_PER_TASK",
     "DEMO_SEED_BASE",
     "SEEDS_PER_TASK",

@@ -1,0 +1,487 @@
+"""pfd-collect: a monitored policy collects Meta-World episodes into a LeRobotDataset.
+
+    pfd-collect --policy smolvla_mw4 --suite mw4 --shift pos --episodes-per-task 5 \\
+        --calibration calib.json --terminate-on-alarm --root /tmp/collected
+    pfd-collect --policy smolvla_mw4 --tasks drawer-open-v3 --threshold 0.01 --handover --root /tmp/dagger
+
+The policy drives ``pfd_gym/MetaWorld-v0`` through `PFDMonitorWrapper`; each
+frame (the observation the policy saw and the action executed on it) carries
+the monitor's score columns (`pfd_gym.data.columns`). At the first alarm the
+episode either ends (``--terminate-on-alarm``: its last frame is the alarm's
+frame, the episode is saved with end reason ``alarm``) or, with
+``--handover``, the env's scripted expert drives the rest of it and its frames
+are marked ``intervention`` (end reason ``hand-over``). The threshold comes
+from a calibration record (checked against the monitor and the policy's
+weights, as ``lerobot-eval --monitor.calibration`` does) or ``--threshold``.
+
+Seeds (`pfd_gym.seeds`): episode ``e`` of the ``j``-th task runs with env seed
+``COLLECT_SEED_BASE + SEEDS_PER_TASK * j + e`` (``--first-seed`` moves the
+base). The env seed is also the monitor's episode number and seeds the
+generation noise of every inference (`inference_noise`), so that
+`pfd_gym.data.score_dataset` can replay the very same computation from the
+recorded frames.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import time
+import warnings
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pfd_gym.seeds import COLLECT_SEED_BASE, SEEDS_PER_TASK
+
+from . import columns as C
+from .record import ACTION_KEY, FPS, IMAGE_KEY, STATE_KEY, dataset_features
+
+#: File next to lerobot's meta/ files that says how a collected dataset was made (and the live traces).
+COLLECT_INFO = "meta/pfd_gym_collect.json"
+#: First word of the generation-noise seed sequence (keeps it apart from the factors' (seed, episode) streams).
+NOISE_STREAM = 0x6E6F6973  # "nois"
+
+
+def collect_seed(task_number: int, episode: int, first_seed: int = COLLECT_SEED_BASE) -> int:
+    """The env seed of collected `episode` of the `task_number`-th task."""
+    return int(first_seed) + SEEDS_PER_TASK * int(task_number) + int(episode)
+
+
+def inference_noise(monitor, episode_seed: int, inference: int) -> torch.Tensor | None:
+    """z0 of the `inference`-th (1-based) inference of an episode: a function of the seed and the index only.
+
+    ``None`` for a deterministic policy (ACT). A standard normal of the
+    policy's noise shape for batch 1, drawn on the CPU from a generator seeded
+    by ``(NOISE_STREAM, episode_seed, inference)``, so that a replay draws it
+    again without the live run's global RNG state.
+    """
+    shape = monitor.adapter.noise_shape(1)
+    if shape is None:
+        return None
+    entropy = np.random.SeedSequence([NOISE_STREAM, int(episode_seed) & 0xFFFFFFFF, int(inference)])
+    generator = torch.Generator().manual_seed(int(entropy.generate_state(1, dtype=np.uint64)[0] >> 1))
+    noise = torch.randn(shape, generator=generator)
+    device = next(monitor.policy.parameters()).device
+    return noise.to(device)
+
+
+def policy_inputs(batch: dict) -> dict:
+    """The policy's inputs only (a pre-processed batch also carries bookkeeping keys)."""
+    return {k: v for k, v in batch.items() if k.startswith("observation.") or k == "task"}
+
+
+@dataclass
+class MonitorOptions:
+    """The monitor a collection (and its replay) runs: `pfd_gym.monitors.make_monitor` name and keywords."""
+
+    name: str = "pfd"
+    sigma: float | None = None
+    num_variants: int = 5
+    rank: int = 64
+    seed: int = 0
+    window: int = 5
+
+    def build(self, loaded):
+        from pfd_gym.monitors import MONITORS, make_monitor
+
+        if self.name not in MONITORS:
+            raise ValueError(f"unknown monitor {self.name!r}; choose from {', '.join(MONITORS)}")
+        if MONITORS[self.name].requires_reference:
+            raise ValueError(
+                f"monitor {self.name!r} needs a reference set; pfd-collect and pfd-score-dataset run "
+                f"monitors without one (pfd, sampling)"
+            )
+        kwargs: dict[str, Any] = {"num_variants": self.num_variants, "seed": self.seed}
+        if self.name == "pfd":
+            kwargs.update(sigma=self.sigma, rank=self.rank)
+        return make_monitor(
+            self.name, loaded.policy, preprocessor=loaded.preprocessor, postprocessor=loaded.postprocessor, **kwargs
+        )
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+@dataclass
+class CollectedEpisode:
+    """What the live run saw of one episode (also written to `COLLECT_INFO`)."""
+
+    episode_index: int
+    task: str
+    seed: int
+    length: int
+    end_reason: str
+    success: bool
+    raw_score_trace: list[float]
+    score_trace: list[float]
+    first_alarm: int | None
+    handover_frame: int | None = None
+
+    @property
+    def max_score(self) -> float:
+        return max(self.score_trace) if self.score_trace else math.nan
+
+
+@dataclass
+class CollectResult:
+    dataset: Any
+    episodes: list[CollectedEpisode]
+    info: dict = field(default_factory=dict)
+
+
+def load_policy(policy):
+    """A `pfd_gym.bench.policies.LoadedPolicy`: a shipped checkpoint name, a checkpoint directory, or a tiny random one."""
+    from pfd_gym.bench.policies import LoadedPolicy
+    from pfd_gym.bench.policies import load_policy as _load
+
+    return policy if isinstance(policy, LoadedPolicy) else _load(str(policy))
+
+
+def _recording(loaded) -> dict:
+    return (loaded.training.get("dataset") or {}).get("recording") or {}
+
+
+def expert_handover(task: str) -> Callable[[dict], np.ndarray]:
+    """The env's scripted Meta-World expert as a hand-over callback: ``info -> action``."""
+    from pfd_gym.envs import make_expert
+
+    expert = make_expert(task)
+    return lambda info: np.clip(np.asarray(expert.get_action(info["state"]), dtype=np.float32), -1.0, 1.0)
+
+
+def run_episode(
+    wrapper,
+    loaded,
+    seed: int,
+    *,
+    handover: Callable[[dict], np.ndarray] | None = None,
+) -> tuple[list[dict], CollectedEpisode]:
+    """One monitored episode: (its frames without ``task``, what the monitor saw).
+
+    Frame t holds o_t, the executed a_t and the wrapper's ``info`` of that
+    step. With ``handover`` the callback drives every step after the first
+    alarm (``info`` of the last step in, action out).
+    """
+    from pfd_gym.policies import to_policy_batch
+
+    policy, pre, post = loaded.policy, loaded.preprocessor, loaded.postprocessor
+    monitor = wrapper.monitor
+    name = monitor.name
+    n = int(policy.config.n_action_steps)
+    stochastic = monitor.adapter.noise_shape(1) is not None
+    obs, info = wrapper.reset(seed=seed)
+    policy.reset()
+    task = info["task"]
+    frames: list[dict] = []
+    handed_at: int | None = None
+    success = False
+    k = 0  # policy-driven steps so far
+    while True:
+        t = len(frames)
+        if handed_at is None:
+            batch = policy_inputs(to_policy_batch({key: v[None] for key, v in obs.items()}, pre, task))
+            kwargs = {}
+            if stochastic and k % n == 0:
+                kwargs["noise"] = inference_noise(monitor, seed, k // n + 1)
+            with torch.inference_mode():
+                action = post(policy.select_action(batch, **kwargs))[0].cpu().numpy().astype(np.float32)
+        else:
+            action = np.asarray(handover(info), dtype=np.float32)
+        image, state = obs["pixels"], np.asarray(obs["agent_pos"], dtype=np.float32)
+        obs, reward, terminated, truncated, info = wrapper.step(action)
+        if handed_at is None:
+            if info[f"{name}_inference"] != k // n + 1:
+                raise RuntimeError(
+                    f"the policy ran {info[f'{name}_inference']} inferences in {k + 1} steps; pfd-collect expects "
+                    f"one every n_action_steps = {n} steps (a policy that refills its action queue otherwise "
+                    f"cannot be replayed by pfd-score-dataset)"
+                )
+            k += 1
+        success = success or bool(info.get("is_success", False))
+        frames.append(
+            {
+                IMAGE_KEY: image,
+                STATE_KEY: state,
+                ACTION_KEY: action,
+                **C.monitor_frame(info, name),
+                "_intervention": handed_at is not None,
+                "_reward": float(reward),
+                "_success": bool(info.get("is_success", False)),
+                "_done": bool(terminated or truncated),
+            }
+        )
+        if handover is not None and handed_at is None and info[f"{name}_alarm"] and not (terminated or truncated):
+            handed_at = t + 1  # the expert drives from the next frame on
+        if terminated or truncated:
+            break
+    summary = info[f"{name}_episode"]
+    if handed_at is not None:
+        reason = "hand-over"
+    elif success:
+        reason = "success"
+    elif info.get(f"{name}_terminated"):
+        reason = "alarm"
+    else:
+        reason = "timeout"
+    episode = CollectedEpisode(
+        episode_index=-1,
+        task=task,
+        seed=int(seed),
+        length=len(frames),
+        end_reason=reason,
+        success=bool(success),
+        raw_score_trace=[float(x) for x in summary["raw_score_trace"]],
+        score_trace=[float(x) for x in summary["score_trace"]],
+        first_alarm=summary["first_alarm"],
+        handover_frame=handed_at,
+    )
+    return frames, episode
+
+
+def _add_episode(dataset, frames: list[dict], episode: CollectedEpisode) -> None:
+    for f in frames:
+        extra = C.episode_frame(
+            intervention=f.pop("_intervention"),
+            reward=f.pop("_reward"),
+            success=f.pop("_success"),
+            done=f.pop("_done"),
+            seed=episode.seed,
+            end_reason=episode.end_reason,
+        )
+        dataset.add_frame({**f, **extra, "task": episode.task})
+    dataset.save_episode()
+
+
+def video_encoder(quality: str):
+    """lerobot's encoder settings: ``"near-lossless"`` (pfd-record's, h264 yuv444p crf 0) or ``"default"`` (lerobot's own)."""
+    if quality == "default":
+        return {}
+    if quality == "near-lossless":
+        from lerobot.configs.video import RGBEncoderConfig
+
+        return {"rgb_encoder": RGBEncoderConfig(vcodec="h264", pix_fmt="yuv444p", crf=0, g=2)}
+    raise ValueError(f"video quality must be 'near-lossless' or 'default', got {quality!r}")
+
+
+def collect(
+    root: str | Path,
+    policy,
+    tasks: list[str] | tuple[str, ...],
+    episodes_per_task: int,
+    *,
+    shift: str = "none",
+    strength: float | None = None,
+    threshold=None,
+    terminate_on_alarm: bool = False,
+    handover: bool | Callable[[str], Callable[[dict], np.ndarray]] = False,
+    monitor: MonitorOptions | None = None,
+    image_size: int | None = None,
+    camera: str | None = None,
+    max_episode_steps: int = 200,
+    use_videos: bool = False,
+    video_quality: str = "near-lossless",
+    first_seed: int = COLLECT_SEED_BASE,
+    repo_id: str | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> CollectResult:
+    """Run the monitored `policy` for `episodes_per_task` episodes per task; write a LeRobotDataset at `root`.
+
+    `policy`: a shipped checkpoint name, a checkpoint directory, a tiny random
+    policy name or a loaded `LoadedPolicy`. `threshold`: a float, a
+    `CalibrationRecord` or a path to one (checked against the monitor and the
+    weights), or None (scores only, no alarm). `handover`: ``True`` hands over
+    to the task's scripted expert at the first alarm (`expert_handover`); a
+    callable ``task -> (info -> action)`` supplies another one. Every episode
+    is kept, whatever its end. Returns the finalised dataset and the live
+    traces (also in ``meta/pfd_gym_collect.json``).
+    """
+    import gymnasium as gym
+    from lerobot.datasets import LeRobotDataset
+    from tqdm import tqdm
+
+    import pfd_gym.envs  # noqa: F401  (registers the env)
+    from pfd_gym.calibration import settings_for
+    from pfd_gym.wrapper import PFDMonitorWrapper
+
+    if terminate_on_alarm and handover:
+        raise ValueError("terminate_on_alarm and handover exclude each other: the alarm either ends the episode or hands it over")
+    if (terminate_on_alarm or handover) and threshold is None:
+        raise ValueError("terminate_on_alarm and handover need a threshold (a calibration record or a float)")
+    loaded = load_policy(policy)
+    options = monitor or MonitorOptions()
+    recording = _recording(loaded)
+    image_size = int(image_size or loaded.image_size or 64)
+    camera = camera or recording.get("camera", "oblique")
+    image_feature = loaded.policy.config.input_features.get(IMAGE_KEY)
+    if image_feature is not None and tuple(image_feature.shape)[-1] != image_size:
+        raise ValueError(f"the policy takes {tuple(image_feature.shape)[-1]} px images, not {image_size}")
+
+    root = Path(root).expanduser()
+    if root.exists():
+        if not overwrite:
+            raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
+        shutil.rmtree(root)
+    features = {**dataset_features(image_size, use_videos), **C.monitor_features(options.name), **C.episode_features()}
+    dataset = LeRobotDataset.create(
+        repo_id=repo_id or f"pfd_gym/{root.name}",
+        fps=FPS,
+        features=features,
+        root=root,
+        robot_type="sawyer",
+        use_videos=use_videos,
+        **(video_encoder(video_quality) if use_videos else {}),
+    )
+    mon = options.build(loaded)
+    episodes: list[CollectedEpisode] = []
+    start = time.perf_counter()
+    bar = tqdm(total=episodes_per_task * len(tasks), desc="collect", unit="ep", disable=not progress)
+    wrapper = None
+    try:
+        for j, task in enumerate(tasks):
+            env = gym.make(
+                "pfd_gym/MetaWorld-v0",
+                task=task,
+                shift=shift,
+                strength=strength,
+                image_size=image_size,
+                camera=camera,
+                max_episode_steps=max_episode_steps,
+            )
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)  # "no threshold given" is the point of a scores-only run
+                wrapper = PFDMonitorWrapper(
+                    env, loaded.policy, mon, threshold=threshold, terminate_on_alarm=terminate_on_alarm,
+                    window=options.window,
+                )
+            takeover = None
+            if handover:
+                takeover = (expert_handover if handover is True else handover)(task)
+            try:
+                for e in range(episodes_per_task):
+                    frames, ep = run_episode(wrapper, loaded, collect_seed(j, e, first_seed), handover=takeover)
+                    ep.episode_index = len(episodes)
+                    _add_episode(dataset, frames, ep)
+                    episodes.append(ep)
+                    bar.update(1)
+                    bar.set_postfix(task=task, end=ep.end_reason)
+            finally:
+                wrapper.close()
+    finally:
+        bar.close()
+        dataset.finalize()
+    info = {
+        "policy": loaded.name,
+        "policy_type": loaded.type,
+        "n_action_steps": int(loaded.policy.config.n_action_steps),
+        "monitor": options.to_dict(),
+        "monitor_settings": settings_for(mon, options.window),
+        "threshold": None if wrapper is None or math.isinf(wrapper.threshold) else float(wrapper.threshold),
+        "terminate_on_alarm": bool(terminate_on_alarm),
+        "handover": bool(handover),
+        "tasks": list(tasks),
+        "shift": shift,
+        "strength": strength,
+        "image_size": image_size,
+        "camera": camera,
+        "max_episode_steps": max_episode_steps,
+        "use_videos": use_videos,
+        "video_quality": video_quality if use_videos else None,
+        "first_seed": int(first_seed),
+        "fps": FPS,
+        "seconds": round(time.perf_counter() - start, 1),
+        "frames": dataset.meta.total_frames,
+        "episodes": [dict(e.__dict__) for e in episodes],
+    }
+    (root / COLLECT_INFO).write_text(json.dumps(info, indent=1))
+    return CollectResult(dataset, episodes, info)
+
+
+def end_reason_counts(episodes) -> dict[str, int]:
+    return {r: sum(e.end_reason == r for e in episodes) for r in C.END_REASONS}
+
+
+def main(argv: list[str] | None = None) -> None:
+    from pfd_gym.envs import suite_tasks
+
+    parser = argparse.ArgumentParser(prog="pfd-collect", description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", default="smolvla_mw4", help="shipped checkpoint name or checkpoint directory")
+    parser.add_argument("--suite", default="mw4", help="suite name from pfd_gym.envs.SUITES")
+    parser.add_argument("--tasks", default=None, help="comma-separated tasks (overrides --suite)")
+    parser.add_argument("--shift", default="none", help="none, pos, env or obj")
+    parser.add_argument("--strength", type=float, default=None)
+    parser.add_argument("--episodes-per-task", type=int, default=5)
+    parser.add_argument("--root", required=True, help="dataset directory (created)")
+    parser.add_argument("--repo-id", default=None, help="dataset name stored in its metadata (no hub push)")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--calibration", default=None, help="calibration record (JSON) whose threshold to use")
+    group.add_argument("--threshold", type=float, default=None, help="explicit threshold on U_t (e.g. to force alarms)")
+    mode = parser.add_mutually_exclusive_group()
+    mode.add_argument("--terminate-on-alarm", action="store_true", help="end an episode at its first alarm")
+    mode.add_argument("--handover", action="store_true", help="at the first alarm the scripted expert takes over")
+    parser.add_argument("--monitor", default="pfd", help="pfd or sampling")
+    parser.add_argument("--sigma", type=float, default=None, help="PFD's sigma (default: the policy type's preset)")
+    parser.add_argument("--num-variants", type=int, default=5)
+    parser.add_argument("--rank", type=int, default=64)
+    parser.add_argument("--monitor-seed", type=int, default=0)
+    parser.add_argument("--window", type=int, default=5)
+    parser.add_argument("--image-size", type=int, default=None, help="default: the checkpoint's training size")
+    parser.add_argument("--camera", default=None, help="default: the checkpoint's training camera")
+    parser.add_argument("--max-episode-steps", type=int, default=200)
+    parser.add_argument("--videos", action="store_true", help="store images as MP4 (see --video-quality)")
+    parser.add_argument("--video-quality", default="near-lossless", choices=("near-lossless", "default"))
+    parser.add_argument("--first-seed", type=int, default=COLLECT_SEED_BASE)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    warnings.filterwarnings("ignore", message="Constant")  # Meta-World's expert gains
+
+    tasks = args.tasks.split(",") if args.tasks else list(suite_tasks(args.suite))
+    result = collect(
+        args.root,
+        args.policy,
+        tasks,
+        args.episodes_per_task,
+        shift=args.shift,
+        strength=args.strength,
+        threshold=args.calibration if args.calibration else args.threshold,
+        terminate_on_alarm=args.terminate_on_alarm,
+        handover=args.handover,
+        monitor=MonitorOptions(
+            args.monitor, args.sigma, args.num_variants, args.rank, args.monitor_seed, args.window
+        ),
+        image_size=args.image_size,
+        camera=args.camera,
+        max_episode_steps=args.max_episode_steps,
+        use_videos=args.videos,
+        video_quality=args.video_quality,
+        first_seed=args.first_seed,
+        repo_id=args.repo_id,
+        overwrite=args.overwrite,
+    )
+    eps = result.episodes
+    print(
+        json.dumps(
+            {
+                "root": str(Path(args.root).expanduser()),
+                "episodes": len(eps),
+                "frames": result.info["frames"],
+                "seconds": result.info["seconds"],
+                "threshold": result.info["threshold"],
+                "end_reasons": end_reason_counts(eps),
+                "success_rate": round(sum(e.success for e in eps) / max(len(eps), 1), 3),
+                "intervention_frames": sum(e.length - e.handover_frame for e in eps if e.handover_frame is not None),
+            },
+            indent=1,
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()
