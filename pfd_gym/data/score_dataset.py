@@ -1,0 +1,479 @@
+"""pfd-score-dataset: replay a policy's monitored inference over every episode of a recorded LeRobotDataset.
+
+    pfd-score-dataset --dataset.root /tmp/collected --policy.path smolvla_mw4 --output-dir /tmp/collected_scored
+    pfd-score-dataset --dataset.root ~/.cache/pfd_gym/datasets/mw4 --policy.path smolvla_mw4 \\
+        --output-dir /tmp/mw4_scored --calibrate /tmp/mw4_calibration.json
+
+For each episode the monitor starts the episode the live run started
+(``monitor.reset(seed=<episode seed>)``: the same perturbation factors) and
+runs one inference every ``n_action_steps`` frames, as the policy's action
+queue does live, on the frames stored in the dataset, with the same
+generation noise (`pfd_gym.data.collect.inference_noise`). Frames marked
+``intervention`` were not driven by the policy and are not scored (the
+policy's queue starts afresh after an intervention). The episode seed is the
+``pfd.episode_seed`` column where the dataset has one (pfd-collect writes it),
+else the episode index.
+
+Writes, under ``--output-dir``:
+
+- a copy of the dataset with the per-frame score columns of
+  `pfd_gym.data.columns` (``pfd.raw_score``, ``pfd.score``, ``pfd.alarm``,
+  ``pfd.inference``), made with lerobot's ``dataset_tools.modify_features``;
+  columns of those names already in the dataset are replaced;
+- ``pfd_scores.md``: one row per episode (U_max, first alarm frame, outcome),
+  the riskiest episodes first flagged;
+- ``pfd_scores.png``: U_t per episode over its frames;
+- ``meta/pfd_gym_scores.json``: all of it as numbers, with the per-inference traces;
+- with ``--calibrate FILE``: a `CalibrationRecord` from the successful
+  episodes' U_max (split conformal, `CalibrationRecord.from_scores`, as
+  ``lerobot-eval --monitor.calibrate`` makes it).
+
+An episode is successful when one of its frames has ``next.success`` and none
+is an intervention; a dataset of pfd-record's expert demonstrations (which
+keeps successful episodes only) counts every episode successful.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import warnings
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from pfd_gym.scoring import RunningWindow
+
+from . import columns as C
+from .collect import COLLECT_INFO, MonitorOptions, inference_noise, load_policy, policy_inputs
+from .record import RECORD_INFO
+
+SCORES_INFO = "meta/pfd_gym_scores.json"
+TABLE_FILE = "pfd_scores.md"
+PLOT_FILE = "pfd_scores.png"
+
+
+@dataclass
+class EpisodeScores:
+    """The replayed scores of one episode."""
+
+    episode_index: int
+    task: str
+    seed: int
+    length: int
+    success: bool | None
+    end_reason: str | None
+    inference_frames: list[int]
+    raw_score_trace: list[float]
+    score_trace: list[float]
+    first_alarm: int | None = None  # 1-based inference
+    first_alarm_frame: int | None = None
+    flagged: bool = False
+
+    @property
+    def max_score(self) -> float:
+        return max(self.score_trace) if self.score_trace else math.nan
+
+
+def open_dataset(root: str | Path, repo_id: str | None = None):
+    from lerobot.datasets import LeRobotDataset
+
+    root = Path(root).expanduser()
+    if not (root / "meta" / "info.json").is_file():
+        raise FileNotFoundError(f"{root} is not a LeRobotDataset (no meta/info.json)")
+    return LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+
+
+def check_compatible(dataset, policy) -> None:
+    """Refuse a dataset the policy cannot be replayed on: missing inputs, other shapes, other action dimension."""
+    features = dataset.meta.features
+    config = policy.config
+    missing = [k for k in config.input_features if k not in features]
+    if missing:
+        raise ValueError(
+            f"the dataset lacks the policy's input features {missing}; it has "
+            f"{sorted(k for k in features if k.startswith('observation'))}"
+        )
+    for key, ft in config.input_features.items():
+        want = tuple(ft.shape)
+        have = tuple(features[key]["shape"])
+        if features[key]["dtype"] in ("image", "video"):
+            have = (have[2], have[0], have[1]) if len(have) == 3 else have  # (H, W, C) -> (C, H, W)
+        if want != have:
+            raise ValueError(f"the policy takes {key} of shape {want}, the dataset stores {have}")
+    action = config.output_features.get("action")
+    if "action" not in features:
+        raise ValueError("the dataset has no 'action' feature")
+    if action is not None and tuple(action.shape) != tuple(features["action"]["shape"]):
+        raise ValueError(
+            f"the policy's action dimension {tuple(action.shape)} does not match the dataset's "
+            f"{tuple(features['action']['shape'])}: it was recorded with another robot or action space"
+        )
+
+
+def _read_info(root: Path, name: str) -> dict:
+    path = root / name
+    return json.loads(path.read_text()) if path.is_file() else {}
+
+
+def _column(dataset, key: str, default=None) -> np.ndarray | None:
+    if key not in dataset.meta.features:
+        return default
+    return np.asarray(dataset.hf_dataset.with_format(None)[key]).reshape(-1)
+
+
+def episode_success(dataset, from_all_successful: bool = False) -> list[bool | None]:
+    """Per episode: success (a frame with ``next.success``, no intervention), or None where unknown."""
+    n = dataset.meta.total_episodes
+    episode = _column(dataset, "episode_index")
+    success = _column(dataset, C.SUCCESS)
+    intervention = _column(dataset, C.INTERVENTION)
+    if success is None:
+        return [True if from_all_successful else None] * n
+    out = []
+    for e in range(n):
+        rows = episode == e
+        ok = bool(success[rows].any())
+        if intervention is not None and intervention[rows].any():
+            ok = False
+        out.append(ok)
+    return out
+
+
+@torch.no_grad()
+def replay_episode(dataset, loaded, monitor, episode_index: int, *, seed: int, window: int,
+                   intervention: np.ndarray | None = None):
+    """Score one episode: (EpisodeScores, its per-frame columns ``raw``, ``score``, ``inference``).
+
+    One inference on the first frame and every ``n_action_steps`` policy
+    frames after it; ``intervention`` (per dataset frame) marks frames that
+    are skipped, after which the next policy frame starts a new chunk.
+    """
+    meta = dataset.meta.episodes[episode_index]
+    start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
+    length = stop - start
+    n = int(loaded.policy.config.n_action_steps)
+    keys = list(loaded.policy.config.input_features)
+    monitor.reset(seed=int(seed), num_entries=1)
+    loaded.policy.eval()
+    win = RunningWindow(window)
+    frames, task = [], None
+    raw = np.zeros(length, np.float32)
+    score = np.zeros(length, np.float32)
+    inference = np.zeros(length, np.int64)
+    queue = 0  # actions left in the policy's queue
+    for f in range(length):
+        if intervention is not None and bool(intervention[start + f]):
+            queue = 0
+        else:
+            if queue == 0:
+                item = dataset[start + f]
+                task = item.get("task", task)
+                batch = {k: item[k][None] for k in keys}
+                if task is not None:
+                    batch["task"] = [task]
+                batch = policy_inputs(loaded.preprocessor(batch))
+                _, u = monitor.predict(batch, inference_noise(monitor, seed, len(win.raw) + 1))
+                win.push(float(u.detach().float().cpu().numpy()[0]))
+                frames.append(f)
+                queue = n
+            queue -= 1
+        if win.raw:
+            raw[f], score[f], inference[f] = win.raw[-1], win.trace[-1], len(win.raw)
+    if task is None:
+        task = dataset[start].get("task", "")
+    result = EpisodeScores(
+        episode_index=episode_index,
+        task=str(task),
+        seed=int(seed),
+        length=length,
+        success=None,
+        end_reason=None,
+        inference_frames=frames,
+        raw_score_trace=list(win.raw),
+        score_trace=list(win.trace),
+    )
+    return result, {"raw": raw, "score": score, "inference": inference}
+
+
+def flag_riskiest(episodes: list[EpisodeScores], top: int) -> list[EpisodeScores]:
+    """The ``top`` episodes of highest U_max (marked ``flagged``), highest first."""
+    ranked = sorted((e for e in episodes if e.score_trace), key=lambda e: -e.max_score)[: max(top, 0)]
+    for e in ranked:
+        e.flagged = True
+    return ranked
+
+
+def markdown_table(episodes: list[EpisodeScores], threshold: float, ranked: list[EpisodeScores]) -> str:
+    thr = "none" if math.isinf(threshold) else f"{threshold:.4g}"
+    lines = [
+        f"Threshold on U_t: {thr}. Riskiest episodes (highest U_max): "
+        + (", ".join(str(e.episode_index) for e in ranked) or "none"),
+        "",
+        "| episode | task | seed | frames | inferences | success | end reason | U_max | first alarm (frame) | flagged |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for e in episodes:
+        success = "?" if e.success is None else ("yes" if e.success else "no")
+        alarm = "-" if e.first_alarm_frame is None else str(e.first_alarm_frame)
+        lines.append(
+            f"| {e.episode_index} | {e.task} | {e.seed} | {e.length} | {len(e.score_trace)} | {success} | "
+            f"{e.end_reason or '-'} | {e.max_score:.4g} | {alarm} | {'**risk**' if e.flagged else ''} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def plot(episodes: list[EpisodeScores], threshold: float, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4))
+    labelled = set()
+    for e in episodes:
+        kind = "unknown" if e.success is None else ("success" if e.success else "failure")
+        colour = {"success": "tab:blue", "failure": "tab:red", "unknown": "tab:grey"}[kind]
+        ax.plot(e.inference_frames, e.score_trace, color=colour, alpha=0.9 if e.flagged else 0.4,
+                lw=2 if e.flagged else 1, label=None if kind in labelled else kind)
+        labelled.add(kind)
+    if not math.isinf(threshold):
+        ax.axhline(threshold, color="k", ls="--", lw=1, label="threshold")
+    ax.set_xlabel("frame")
+    ax.set_ylabel("U_t (windowed score)")
+    ax.set_title("Offline monitor scores per episode (thick: flagged riskiest)")
+    ax.legend(loc="upper left", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _threshold(threshold, monitor, window: int) -> float:
+    from pfd_gym.wrapper.tap import resolve_threshold
+
+    if threshold is None:
+        return math.inf
+    return resolve_threshold(threshold, monitor, window)
+
+
+def score_dataset(
+    root: str | Path,
+    policy,
+    output_dir: str | Path | None = None,
+    *,
+    monitor: MonitorOptions | None = None,
+    threshold=None,
+    calibrate: str | Path | None = None,
+    alpha: float = 0.05,
+    top: int = 5,
+    all_successful: bool | None = None,
+    repo_id: str | None = None,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Score every episode of the dataset at `root` offline; returns the results (also written under `output_dir`).
+
+    `monitor`: None takes the settings the dataset was collected with (its
+    ``meta/pfd_gym_collect.json``), else the defaults. `threshold`: a float, a
+    `CalibrationRecord` or a path to one (checked against monitor and
+    weights); None uses the record `calibrate` makes, if any, else no alarm.
+    `output_dir`: None writes no dataset copy (tables and traces are returned only).
+    """
+    from tqdm import tqdm
+
+    from pfd_gym.calibration import CalibrationRecord, settings_for
+    from pfd_gym.monitors import describe_policy
+
+    root = Path(root).expanduser()
+    dataset = open_dataset(root, repo_id)
+    loaded = load_policy(policy)
+    check_compatible(dataset, loaded.policy)
+    collected = _read_info(root, COLLECT_INFO)
+    if monitor is None:
+        monitor = MonitorOptions(**collected["monitor"]) if collected.get("monitor") else MonitorOptions()
+    mon = monitor.build(loaded)
+    window = monitor.window
+    thr = _threshold(threshold, mon, window)  # refuses a record made for another policy before any work
+    if all_successful is None:
+        all_successful = bool(_read_info(root, RECORD_INFO))  # pfd-record keeps successful episodes only
+    successes = episode_success(dataset, all_successful)
+    seeds_col = _column(dataset, C.EPISODE_SEED)
+    reasons_col = _column(dataset, C.END_REASON)
+    intervention = _column(dataset, C.INTERVENTION)
+    n_ep = dataset.meta.total_episodes
+    total = dataset.meta.total_frames
+    columns = {
+        "raw": np.zeros(total, np.float32),
+        "score": np.zeros(total, np.float32),
+        "alarm": np.zeros(total, bool),
+        "inference": np.zeros(total, np.int64),
+    }
+    episodes: list[EpisodeScores] = []
+    for e in tqdm(range(n_ep), desc="score", unit="ep", disable=not progress):
+        meta = dataset.meta.episodes[e]
+        start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
+        seed = int(seeds_col[start]) if seeds_col is not None else e
+        scored, cols = replay_episode(dataset, loaded, mon, e, seed=seed, window=window, intervention=intervention)
+        scored.success = successes[e]
+        scored.end_reason = None if reasons_col is None else str(reasons_col[start])
+        for key, value in cols.items():
+            columns[key][start:stop] = value
+        episodes.append(scored)
+
+    record = None
+    if calibrate is not None:
+        u_max = [e.max_score for e in episodes if e.success and e.score_trace]
+        if not any(s is not None for s in successes):
+            raise ValueError(
+                "the dataset says nothing about success (no next.success column); pass all_successful=True "
+                "(--all-successful) if every episode succeeded"
+            )
+        record = CalibrationRecord.from_scores(u_max, alpha, settings_for(mon, window), policy=describe_policy(loaded.policy))
+        record.save(calibrate)
+        if threshold is None:
+            thr = float(record.threshold)
+    if not math.isinf(thr):
+        for e in episodes:
+            meta = dataset.meta.episodes[e.episode_index]
+            start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
+            hits = [i for i, s in enumerate(e.score_trace) if s > thr]
+            e.first_alarm = hits[0] + 1 if hits else None
+            e.first_alarm_frame = e.inference_frames[hits[0]] if hits else None
+            columns["alarm"][start:stop] = columns["score"][start:stop] > thr
+    ranked = flag_riskiest(episodes, top)
+    agreement = live_agreement(dataset, columns, monitor.name)
+
+    result = {
+        "dataset": str(root),
+        "policy": loaded.name,
+        "monitor": monitor.to_dict(),
+        "monitor_settings": settings_for(mon, window),
+        "threshold": None if math.isinf(thr) else thr,
+        "calibration": None if record is None else {"path": str(calibrate), "threshold": record.threshold,
+                                                   "num_rollouts": record.num_rollouts, "alpha": alpha},
+        "riskiest": [e.episode_index for e in ranked],
+        "live_agreement": agreement,
+        "episodes": [asdict(e) | {"max_score": e.max_score} for e in episodes],
+    }
+    if output_dir is not None:
+        write_copy(dataset, columns, Path(output_dir).expanduser(), monitor.name, repo_id, overwrite)
+        out = Path(output_dir).expanduser()
+        for name in (COLLECT_INFO, RECORD_INFO):  # lerobot's tools copy only their own meta files
+            if (root / name).is_file():
+                shutil.copy2(root / name, out / name)
+        (out / SCORES_INFO).write_text(json.dumps(result, indent=1, default=float))
+        (out / TABLE_FILE).write_text(markdown_table(episodes, thr, ranked))
+        plot(episodes, thr, out / PLOT_FILE)
+    return result
+
+
+def live_agreement(dataset, columns: dict, name: str) -> dict | None:
+    """How far the offline per-frame scores are from score columns already in the dataset (a live run's)."""
+    live_raw = _column(dataset, C.raw_score_column(name))
+    live_score = _column(dataset, C.score_column(name))
+    if live_raw is None or live_score is None:
+        return None
+    intervention = _column(dataset, C.INTERVENTION)
+    rows = np.ones(len(live_raw), bool) if intervention is None else ~intervention.astype(bool)
+    d_raw = np.abs(columns["raw"][rows].astype(np.float64) - live_raw[rows].astype(np.float64))
+    d_score = np.abs(columns["score"][rows].astype(np.float64) - live_score[rows].astype(np.float64))
+    scale = float(np.abs(live_raw[rows]).max()) if rows.any() else 0.0
+    return {
+        "frames": int(rows.sum()),
+        "equal_frames": int((d_raw == 0).sum()),
+        "max_abs_diff_raw": float(d_raw.max()) if rows.any() else 0.0,
+        "max_abs_diff_score": float(d_score.max()) if rows.any() else 0.0,
+        "max_rel_diff_raw": float(d_raw.max() / scale) if scale > 0 else 0.0,
+    }
+
+
+def write_copy(dataset, columns: dict, output_dir: Path, name: str, repo_id: str | None, overwrite: bool):
+    """The dataset with the score columns, through lerobot's ``dataset_tools`` (columns of the same names replaced).
+
+    ``add_features`` refuses a name the dataset has, so a dataset that already
+    carries score columns (a collected one) first goes through
+    ``remove_feature`` into a temporary copy.
+    """
+    from lerobot.datasets.dataset_tools import add_features, remove_feature
+
+    if output_dir.exists():
+        if not overwrite:
+            raise FileExistsError(f"{output_dir} exists; pass overwrite=True (--overwrite) to replace it")
+        shutil.rmtree(output_dir)
+    feats = C.monitor_features(name)
+    values = {
+        C.raw_score_column(name): columns["raw"],
+        C.score_column(name): columns["score"],
+        C.alarm_column(name): columns["alarm"],
+        C.inference_column(name): columns["inference"],
+    }
+    repo_id = repo_id or f"{dataset.repo_id}_scored"
+    replace = [k for k in feats if k in dataset.meta.features]
+    tmp = output_dir.with_name(output_dir.name + ".removing")
+    source = dataset
+    try:
+        if replace:
+            shutil.rmtree(tmp, ignore_errors=True)
+            source = remove_feature(dataset, replace, output_dir=tmp, repo_id=repo_id)
+        return add_features(source, {k: (values[k], feats[k]) for k in feats}, output_dir=output_dir, repo_id=repo_id)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="pfd-score-dataset", description=__doc__.splitlines()[0])
+    parser.add_argument("--dataset.root", dest="root", required=True, help="LeRobotDataset directory")
+    parser.add_argument("--dataset.repo_id", dest="repo_id", default=None, help="its name (default: from the directory)")
+    parser.add_argument("--policy.path", dest="policy", required=True, help="shipped checkpoint name or checkpoint directory")
+    parser.add_argument("--output-dir", default=None, help="scored copy, table and plot (default: <root>_scored)")
+    group = parser.add_mutually_exclusive_group()
+    group.add_argument("--calibration", default=None, help="calibration record (JSON) whose threshold to use")
+    group.add_argument("--threshold", type=float, default=None)
+    parser.add_argument("--calibrate", default=None, help="write a calibration record from the successful episodes")
+    parser.add_argument("--alpha", type=float, default=0.05)
+    parser.add_argument("--top", type=int, default=5, help="how many riskiest episodes to flag")
+    parser.add_argument("--all-successful", action="store_true", help="count every episode successful")
+    parser.add_argument("--monitor", default=None, help="pfd or sampling (default: as collected, else pfd)")
+    parser.add_argument("--sigma", type=float, default=None)
+    parser.add_argument("--num-variants", type=int, default=None)
+    parser.add_argument("--rank", type=int, default=None)
+    parser.add_argument("--monitor-seed", type=int, default=None)
+    parser.add_argument("--window", type=int, default=None)
+    parser.add_argument("--overwrite", action="store_true")
+    args = parser.parse_args(argv)
+    warnings.filterwarnings("ignore", message="Constant")
+
+    root = Path(args.root).expanduser()
+    collected = _read_info(root, COLLECT_INFO).get("monitor") or {}
+    options = MonitorOptions(**collected)
+    for field_name, value in (("name", args.monitor), ("sigma", args.sigma), ("num_variants", args.num_variants),
+                              ("rank", args.rank), ("seed", args.monitor_seed), ("window", args.window)):
+        if value is not None:
+            setattr(options, field_name, value)
+    output_dir = Path(args.output_dir) if args.output_dir else root.with_name(root.name + "_scored")
+    result = score_dataset(
+        root,
+        args.policy,
+        output_dir,
+        monitor=options,
+        threshold=args.calibration if args.calibration else args.threshold,
+        calibrate=args.calibrate,
+        alpha=args.alpha,
+        top=args.top,
+        all_successful=True if args.all_successful else None,
+        repo_id=args.repo_id,
+        overwrite=args.overwrite,
+    )
+    print((output_dir / TABLE_FILE).read_text())
+    print(json.dumps({k: result[k] for k in ("threshold", "calibration", "riskiest", "live_agreement")}, indent=1))
+    print(f"scored dataset, table and plot: {output_dir}")
+
+
+if __name__ == "__main__":
+    main()
