@@ -310,6 +310,7 @@ def collect(
     import pfd_gym.envs  # noqa: F401  (registers the env)
     from pfd_gym.calibration import settings_for
     from pfd_gym.wrapper import PFDMonitorWrapper
+    from pfd_gym.wrapper.tap import resolve_threshold
 
     if terminate_on_alarm and handover:
         raise ValueError("terminate_on_alarm and handover exclude each other: the alarm either ends the episode or hands it over")
@@ -323,6 +324,10 @@ def collect(
     image_feature = loaded.policy.config.input_features.get(IMAGE_KEY)
     if image_feature is not None and tuple(image_feature.shape)[-1] != image_size:
         raise ValueError(f"the policy takes {tuple(image_feature.shape)[-1]} px images, not {image_size}")
+
+    mon = options.build(loaded)
+    # A record made for another policy or other monitor settings is refused here, before anything is written.
+    threshold = math.inf if threshold is None else resolve_threshold(threshold, mon, options.window)
 
     root = Path(root).expanduser()
     if root.exists():
@@ -339,11 +344,9 @@ def collect(
         use_videos=use_videos,
         **(video_encoder(video_quality) if use_videos else {}),
     )
-    mon = options.build(loaded)
     episodes: list[CollectedEpisode] = []
     start = time.perf_counter()
     bar = tqdm(total=episodes_per_task * len(tasks), desc="collect", unit="ep", disable=not progress)
-    wrapper = None
     try:
         for j, task in enumerate(tasks):
             env = gym.make(
@@ -355,12 +358,10 @@ def collect(
                 camera=camera,
                 max_episode_steps=max_episode_steps,
             )
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)  # "no threshold given" is the point of a scores-only run
-                wrapper = PFDMonitorWrapper(
-                    env, loaded.policy, mon, threshold=threshold, terminate_on_alarm=terminate_on_alarm,
-                    window=options.window,
-                )
+            wrapper = PFDMonitorWrapper(
+                env, loaded.policy, mon, threshold=threshold, terminate_on_alarm=terminate_on_alarm,
+                window=options.window,
+            )
             takeover = None
             if handover:
                 takeover = (expert_handover if handover is True else handover)(task)
@@ -383,7 +384,7 @@ def collect(
         "n_action_steps": int(loaded.policy.config.n_action_steps),
         "monitor": options.to_dict(),
         "monitor_settings": settings_for(mon, options.window),
-        "threshold": None if wrapper is None or math.isinf(wrapper.threshold) else float(wrapper.threshold),
+        "threshold": None if math.isinf(threshold) else float(threshold),
         "terminate_on_alarm": bool(terminate_on_alarm),
         "handover": bool(handover),
         "tasks": list(tasks),

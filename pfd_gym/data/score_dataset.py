@@ -328,12 +328,12 @@ def score_dataset(
 
     record = None
     if calibrate is not None:
-        u_max = [e.max_score for e in episodes if e.success and e.score_trace]
         if not any(s is not None for s in successes):
             raise ValueError(
                 "the dataset says nothing about success (no next.success column); pass all_successful=True "
                 "(--all-successful) if every episode succeeded"
             )
+        u_max = [e.max_score for e in episodes if e.success and e.score_trace]
         record = CalibrationRecord.from_scores(u_max, alpha, settings_for(mon, window), policy=describe_policy(loaded.policy))
         record.save(calibrate)
         if threshold is None:
