@@ -210,6 +210,11 @@ class ACE(Sampling):
         self.check_is_fitted()  # before drawing K chunks for nothing
         return super().predict_prepared(batch, noise)
 
+    @torch.no_grad()
+    def predict_split(self, batch: dict, noise: torch.Tensor | None = None):
+        self.check_is_fitted()  # in the caller, not later in an asynchronous worker
+        return super().predict_split(batch, noise)
+
     def score(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
         self.check_is_fitted()
         ace = action_conditional_entropy(self.points(chunks, batch), self.cell_size_)

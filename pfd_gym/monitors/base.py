@@ -169,6 +169,20 @@ class Monitor(BaseEstimator, ABC):
     def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """As :meth:`predict`, for a batch the policy has already prepared (the wrapper's entry point)."""
 
+    #: whether :meth:`predict_split` returns the executed chunk before the rest of the score's work
+    defers_score: bool = False
+
+    def predict_split(self, batch: dict, noise: torch.Tensor | None = None):
+        """(executed chunk (B, H, d), a callable returning u_t (B,)) for a prepared batch.
+
+        Monitors that can act before they score (PFD, Sampling: ``defers_score``)
+        compute only the executed chunk here and leave the rest to the callable,
+        which `AsyncMonitor` runs in a worker thread.  This default computes
+        everything now.
+        """
+        chunk, u = self.predict_prepared(batch, noise)
+        return chunk, lambda: u
+
     def fit(self, reference) -> "Monitor":
         return self
 

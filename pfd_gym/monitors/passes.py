@@ -40,10 +40,26 @@ def run_passes(adapter: PolicyAdapter, batch: dict, passes: list[Pass], share_pr
     prefix embedding) runs once for all passes.  The first pass with one copy
     and no context is exactly the unmonitored computation.
     """
+    first, rest = split_passes(adapter, batch, passes, share_prefix)
+    return torch.cat([first, rest()])
+
+
+@torch.no_grad()
+def split_passes(
+    adapter: PolicyAdapter, batch: dict, passes: list[Pass], share_prefix: bool
+) -> tuple[torch.Tensor, Callable[[], torch.Tensor]]:
+    """Run the first pass now; return its chunks (copies, B, H, d) and a callable that runs the others.
+
+    The callable returns the other passes' chunks, stacked, and may run in
+    another thread (the asynchronous monitor): it enters ``torch.no_grad``
+    itself, since grad mode is per thread, and what it patches or hooks acts
+    in its own thread only.  It reuses the first pass's prefix when
+    ``share_prefix``.
+    """
     B = batch_size(batch)
     cache: dict = {}
-    chunks = []
-    for p in passes:
+
+    def run(p: Pass) -> torch.Tensor:
         inputs = batch if (share_prefix or p.copies == 1) else repeat_batch(batch, p.copies)
         prefix = adapter.shared_prefix(p.copies, cache) if share_prefix else nullcontext()
         extra = p.context() if p.context is not None else nullcontext()
@@ -51,8 +67,17 @@ def run_passes(adapter: PolicyAdapter, batch: dict, passes: list[Pass], share_pr
             chunk = adapter.chunk(dict(inputs), p.noise)
         if chunk.shape[0] != p.copies * B:
             raise RuntimeError(f"policy returned {chunk.shape[0]} chunks for {p.copies} copies x {B} entries")
-        chunks.append(chunk.reshape(p.copies, B, *chunk.shape[1:]))
-    return torch.cat(chunks)
+        return chunk.reshape(p.copies, B, *chunk.shape[1:])
+
+    first = run(passes[0])
+
+    @torch.no_grad()
+    def rest() -> torch.Tensor:
+        if len(passes) == 1:
+            return first[:0]
+        return torch.cat([run(p) for p in passes[1:]])
+
+    return first, rest
 
 
 @contextmanager

@@ -10,7 +10,7 @@ from ..perturb.policy_types import known_type
 from ..perturb.targets import resolve_targets
 from ..scoring import chunk_variance
 from .base import Monitor
-from .passes import Pass, repeat_noise, run_passes
+from .passes import Pass, repeat_noise, split_passes
 
 MODES = ("batched", "sequential")
 
@@ -133,15 +133,40 @@ class PFD(Monitor):
         """Bytes of the factors, the only memory the perturbation holds (one copy)."""
         return sum(f.nbytes for f in (self._factors or {}).values())
 
+    @property
+    def defers_score(self) -> bool:
+        """Whether :meth:`predict_split` returns the chunk before the perturbed variants run."""
+        return self.mode == "sequential" or self.exact_base
+
     @torch.no_grad()
     def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
         """Run all K variants; return (variant 0's chunk (B, H, d), u_t (B,))."""
-        chunks = self.variant_chunks(batch, noise)
-        return chunks[0], chunk_variance(chunks.float())
+        chunk, score = self.predict_split(batch, noise)
+        return chunk, score()
+
+    @torch.no_grad()
+    def predict_split(self, batch: dict, noise: torch.Tensor | None = None):
+        """(variant 0's chunk (B, H, d), a callable that runs the perturbed variants and returns u_t (B,)).
+
+        The chunk is computed here, as the unmonitored policy computes it; the
+        callable may run in another thread while the chunk executes (that is
+        what `AsyncMonitor` does).  The synchronous :meth:`predict` calls the
+        same two pieces one after the other, so both give the same u_t.
+        """
+        first, rest = self._split_variants(batch, noise)
+
+        def score() -> torch.Tensor:
+            return chunk_variance(torch.cat([first, rest()]).float())
+
+        return first[0], score
 
     @torch.no_grad()
     def variant_chunks(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The K variants' chunks, shape (K, B, H, d), all on the same noise."""
+        first, rest = self._split_variants(batch, noise)
+        return torch.cat([first, rest()])
+
+    def _split_variants(self, batch: dict, noise: torch.Tensor | None):
         B = self._check_entries(batch)
         K = self.num_variants
         if noise is None:
@@ -166,4 +191,4 @@ class PFD(Monitor):
             )
             for v in groups
         ]
-        return run_passes(self.adapter, batch, passes, self.adapter.can_share_prefix(self.target_names))
+        return split_passes(self.adapter, batch, passes, self.adapter.can_share_prefix(self.target_names))

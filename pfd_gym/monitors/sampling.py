@@ -8,7 +8,7 @@ from torch import nn
 from ..perturb.lowrank import episode_generator
 from ..scoring import chunk_variance
 from .base import Monitor
-from .passes import Pass, run_passes
+from .passes import Pass, split_passes
 
 MODES = ("batched", "sequential")
 
@@ -69,23 +69,40 @@ class Sampling(Monitor):
 
     def sample_chunks(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The K samples' chunks, (K, B, H, d); sample 0 on ``noise`` (or the policy's own z0)."""
+        first, rest = self._split_samples(batch, noise)
+        return torch.cat([first, rest()])
+
+    def _split_samples(self, batch: dict, noise: torch.Tensor | None):
         B = self._check_entries(batch)
         if noise is None:
             noise = self.adapter.sample_noise(B, next(self.policy.parameters()).device)
         elif noise.shape[0] != B:
             raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
-        extra = self.extra_noise(noise)
+        extra = self.extra_noise(noise)  # drawn here, in call order, whichever thread runs the samples
         K = self.num_samples
         if self.mode == "sequential":
             passes = [Pass(1, noise)] + [Pass(1, extra[k]) for k in range(K - 1)]
         else:
             passes = [Pass(1, noise), Pass(K - 1, extra.reshape(-1, *noise.shape[1:]))]
-        return run_passes(self.adapter, batch, passes, share_prefix=self.adapter.can_share_prefix([]))
+        return split_passes(self.adapter, batch, passes, share_prefix=self.adapter.can_share_prefix([]))
+
+    #: sample 0 (the executed chunk) always runs alone, before the other samples
+    defers_score = True
 
     @torch.no_grad()
     def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
-        chunks = self.sample_chunks(batch, noise)
-        return chunks[0], self.score(chunks, batch)
+        chunk, score = self.predict_split(batch, noise)
+        return chunk, score()
+
+    @torch.no_grad()
+    def predict_split(self, batch: dict, noise: torch.Tensor | None = None):
+        """(sample 0's chunk, a callable that draws the other samples and returns u_t): see `PFD.predict_split`."""
+        first, rest = self._split_samples(batch, noise)
+
+        def score() -> torch.Tensor:
+            return self.score(torch.cat([first, rest()]), batch)
+
+        return first[0], score
 
     def score(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
         return chunk_variance(chunks.float())

@@ -10,11 +10,12 @@ so that a wrapper that has patched the instance's methods is not re-entered.
 from __future__ import annotations
 
 import inspect
-from contextlib import contextmanager, nullcontext
+from contextlib import ExitStack, contextmanager, nullcontext
 
 import torch
 from torch import nn
 
+from .threads import patched_in_thread
 
 
 def batch_size(batch: dict) -> int:
@@ -120,26 +121,23 @@ class SmolVLAAdapter(PolicyAdapter):
 
     @contextmanager
     def shared_prefix(self, copies: int, cache: dict):
-        """The first pass computes ``embed_prefix`` and keeps it in ``cache``; later passes reuse it."""
-        model = self.policy.model
-        had_own = "embed_prefix" in vars(model)
-        original = model.embed_prefix
+        """The first pass computes ``embed_prefix`` and keeps it in ``cache``; later passes reuse it.
 
-        def embed_prefix_shared(*args, **kwargs):
-            if "prefix" not in cache:
-                cache["prefix"] = original(*args, **kwargs)
-            if copies == 1:
-                return cache["prefix"]
-            return tuple(t.repeat(copies, *([1] * (t.ndim - 1))) for t in cache["prefix"])
+        The patch acts in the current thread only (`pfd_gym.perturb.threads`).
+        """
 
-        model.embed_prefix = embed_prefix_shared
-        try:
+        def make(original):
+            def embed_prefix_shared(*args, **kwargs):
+                if "prefix" not in cache:
+                    cache["prefix"] = original(*args, **kwargs)
+                if copies == 1:
+                    return cache["prefix"]
+                return tuple(t.repeat(copies, *([1] * (t.ndim - 1))) for t in cache["prefix"])
+
+            return embed_prefix_shared
+
+        with patched_in_thread(self.policy.model, "embed_prefix", make):
             yield
-        finally:
-            if had_own:
-                model.embed_prefix = original
-            else:
-                del model.embed_prefix
 
 
 class PiAdapter(PolicyAdapter):
@@ -179,26 +177,19 @@ class PiAdapter(PolicyAdapter):
         def repeat(t: torch.Tensor) -> torch.Tensor:
             return t if copies == 1 else t.repeat(copies, *([1] * (t.ndim - 1)))
 
-        model, policy = self.policy.model, self.policy
-        embed_prefix = model.embed_prefix
+        def make_embed(original):
+            def embed_prefix_shared(*args, **kwargs):
+                if "prefix" not in cache:
+                    cache["prefix"] = original(*args, **kwargs)
+                return tuple(repeat(t) for t in cache["prefix"])
 
-        def embed_prefix_shared(*args, **kwargs):
-            if "prefix" not in cache:
-                cache["prefix"] = embed_prefix(*args, **kwargs)
-            return tuple(repeat(t) for t in cache["prefix"])
+            return embed_prefix_shared
 
-        patched = [(model, "embed_prefix", embed_prefix_shared)]
-        if hasattr(type(policy), "prepare_state"):  # pi0 only
-            prepare_state = policy.prepare_state
-            patched.append((policy, "prepare_state", lambda batch: repeat(prepare_state(batch))))
-        saved = [(obj, name, vars(obj).get(name)) for obj, name, _ in patched]
-        try:
-            for obj, name, fn in patched:
-                setattr(obj, name, fn)
+        # Each patch acts in the current thread only (pfd_gym.perturb.threads).
+        with ExitStack() as stack:
+            stack.enter_context(patched_in_thread(self.policy.model, "embed_prefix", make_embed))
+            if hasattr(type(self.policy), "prepare_state"):  # pi0 only
+                stack.enter_context(
+                    patched_in_thread(self.policy, "prepare_state", lambda original: lambda b: repeat(original(b)))
+                )
             yield
-        finally:
-            for obj, name, own in saved:
-                if own is not None:
-                    setattr(obj, name, own)
-                else:
-                    vars(obj).pop(name, None)

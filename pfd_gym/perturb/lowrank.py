@@ -22,6 +22,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .threads import in_thread
+
 
 def episode_generator(seed: int, episode: int) -> torch.Generator:
     """A CPU generator for one episode's factors; independent streams per (seed, episode)."""
@@ -160,7 +162,10 @@ def perturbed(
     one variant (the sequential fallback).  ``batch_dim`` is that axis inside
     the targets (one int, or one per target name); ``rows``, when given, is
     the size it must have (variants x batch), checked at every call.  Hooks
-    are removed even when the block raises.
+    are removed even when the block raises, and act only in the thread that
+    entered the block: another thread's concurrent forward pass through the
+    same modules (the asynchronous monitor's next unperturbed pass) is not
+    perturbed.
     """
     modules = dict(model.named_modules())
     handles = []
@@ -168,7 +173,8 @@ def perturbed(
         if not (len(variants) == 1 and variants.start == 0):
             for name, f in factors.items():
                 dim = batch_dim[name] if isinstance(batch_dim, dict) else batch_dim
-                handles.append(modules[name].register_forward_hook(_variants_hook(f, variants, dim, name, rows)))
+                hook = in_thread(_variants_hook(f, variants, dim, name, rows))
+                handles.append(modules[name].register_forward_hook(hook))
         yield
     finally:
         for handle in handles:
