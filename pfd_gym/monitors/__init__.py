@@ -1,6 +1,7 @@
 """Runtime failure monitors behind one interface: ``reset``, ``predict``, ``fit``, ``settings``."""
 
 from .ace import ACE, AbsolutePositions, DeltaPositions
+from .asynchronous import AsyncMonitor, PendingScore, WorkerError
 from .base import Monitor, NotFittedError, describe_policy, weights_fingerprint
 from .embedding import RND, EmbeddingMonitor, PCAKMeans
 from .factory import MONITORS, make_monitor, normalizer_stats
@@ -22,16 +23,19 @@ __all__ = [
     "PFD",
     "RND",
     "AbsolutePositions",
+    "AsyncMonitor",
     "DeltaPositions",
     "EmbeddingMonitor",
     "Monitor",
     "NotFittedError",
     "PCAKMeans",
+    "PendingScore",
     "RecordedInference",
     "RecordedRollout",
     "Recorder",
     "ReferenceSet",
     "Sampling",
+    "WorkerError",
     "describe_policy",
     "load_rollouts",
     "make_monitor",
