@@ -399,3 +399,45 @@ def test_every_auroc_has_a_bootstrap_interval_and_pfd_a_paired_p_value_against_e
                 assert (lo is None or math.isnan(lo)) or lo <= r[key] <= hi, (method, shift, key)
     assert set(run["pfd_beats"]) == set(run["methods"]) - {"pfd"}
     assert all(0 < p <= 1 for per in run["pfd_beats"].values() for p in per.values() if not math.isnan(p))
+
+
+def test_recording_renders_only_at_the_policys_cadence_and_records_the_same_inputs(tmp_path, monkeypatch):
+    """jobs.record renders every n_action_steps steps; every recorded input equals a render-every-step run."""
+    from pfd_gym.bench import jobs
+
+    params = {"policy": "tiny-random-smolvla", "task": "drawer-open-v3", "shift": "env", "strength": 1.0,
+              "image_size": 32, "max_episode_steps": 12, "seeds": [3000000], "label_rule": "env"}
+    used = []
+    make_env = jobs.make_env
+
+    def spy(p, render_every=1):
+        used.append(render_every)
+        return make_env(p, render_every=render_every)
+
+    monkeypatch.setattr(jobs, "make_env", spy)
+    jobs.record(params, tmp_path / "cadence.pt")
+    monkeypatch.setattr(jobs, "make_env", lambda p, render_every=1: make_env(p, render_every=1))
+    jobs.record(params, tmp_path / "every.pt")
+    assert used == [jobs.load_policy("tiny-random-smolvla").policy.config.n_action_steps] and used[0] > 1
+    fast, slow = load_shard(tmp_path / "cadence.pt")[0], load_shard(tmp_path / "every.pt")[0]
+    assert len(fast.inferences) == len(slow.inferences) > 1
+    for a, b in zip(fast.inferences, slow.inferences):
+        assert a.batch.keys() == b.batch.keys()
+        for key in a.batch:
+            if isinstance(a.batch[key], torch.Tensor):
+                assert torch.equal(a.batch[key], b.batch[key]), key
+        assert torch.equal(a.noise, b.noise)
+    assert torch.equal(fast.meta["frames"], slow.meta["frames"])
+
+
+def test_sigma_preset_takes_the_policy_types_default_without_a_sweep(mini):
+    from pfd_gym.perturb.policy_types import POLICY_TYPES
+
+    config, root, _ = mini
+    bench = _bench(config.replace(sigma="preset", sigma_sweep_policies=[]), root)
+    sigma, info = bench.choose_sigma(bench.runs[0])
+    assert sigma == POLICY_TYPES["smolvla"].sigma and info["rule"] == "the smolvla preset" and not info["sweep"]
+    from pfd_gym.bench.cli import _sigma
+
+    assert _sigma("preset") == "preset" and _sigma("smolvla_mw4=preset,act_mw4=0.2") == {
+        "smolvla_mw4": "preset", "act_mw4": 0.2}

@@ -328,3 +328,25 @@ def test_fixed_length_episodes_keep_stepping_after_success_and_report_it() -> No
                 break
     env.close()
     assert terminated and info["is_success"] and step == successes.index(True) + 1
+
+
+def test_render_every_renders_the_frames_a_queued_policy_reads_and_repeats_them_between() -> None:
+    """render_every=5: frames at reset and every 5th step equal those of render_every=1; others repeat."""
+    frames = {}
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(12, 4)).astype(np.float32)
+    for every in (1, 5):
+        env = envs.MetaWorldShiftEnv("drawer-open-v3", shift="env", image_size=32, render_every=every)
+        obs, _ = env.reset(seed=SEED)
+        seen = [obs["pixels"].copy()]
+        for a in actions:
+            obs, *_ = env.step(a)
+            seen.append(obs["pixels"].copy())
+        env.close()
+        frames[every] = seen
+    for step in (0, 5, 10):
+        np.testing.assert_array_equal(frames[5][step], frames[1][step])
+    assert not np.array_equal(frames[1][3], frames[1][0])  # the scene moves, so the repeat is visible
+    for step in (1, 4, 6, 12):
+        np.testing.assert_array_equal(frames[5][step], frames[5][step - step % 5])
+    with pytest.raises(ValueError, match="render_every"):
+        envs.MetaWorldShiftEnv("drawer-open-v3", render_every=0)

@@ -1,7 +1,7 @@
 """pfd-bench: failure detection under shift on the Meta-World suites, the PFD paper's protocol.
 
     pfd-bench                      # quick: suite mw4, SmolVLA, small sets (about 10 min on 2 cores)
-    pfd-bench --full --workers 2   # docs/benchmark.md: both policies, sigma sweep, K ablation
+    pfd-bench --full --workers 2   # docs/benchmark.md: both policies at the paper's set sizes
     pfd-bench --full --backend ray --ray-address auto --out /shared/bench   # the same on a Ray cluster
     pfd-bench --policies tiny-random-smolvla --tasks drawer-open-v3 --label-rule seed_parity \\
         --ref-per-task 2 --cal-per-task 19 --eval-per-task 2 --max-episode-steps 20   # protocol smoke test
@@ -46,10 +46,10 @@ def _strengths(text: str) -> dict[str, float]:
 
 
 def _sigma(text: str):
-    if text == "auto":
-        return "auto"
+    if text in ("auto", "preset"):
+        return text
     if "=" in text:
-        return {k: (v if v == "auto" else float(v)) for k, v in (i.split("=", 1) for i in _csv(text))}
+        return {k: (v if v in ("auto", "preset") else float(v)) for k, v in (i.split("=", 1) for i in _csv(text))}
     return float(text)
 
 
@@ -88,7 +88,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "at some step), which removes the episode-length confound")
     p.add_argument("--num-variants", type=int, help="K of every method")
     p.add_argument("--alpha", type=float)
-    p.add_argument("--sigma", type=_sigma, help="'auto', a float, or policy=value,...")
+    p.add_argument("--sigma", type=_sigma, help="'auto' (the in-distribution sweep), 'preset' (the policy type's), a float, or policy=value,...")
     p.add_argument("--sigma-grid", type=lambda t: [float(x) for x in _csv(t)], help="sigmas of the sweep, e.g. 0.05,0.1,0.2")
     p.add_argument("--sigma-sweep", type=_csv, help="policies to sweep sigma for ('' for none)")
     p.add_argument("--sigma-sensitivity", action=argparse.BooleanOptionalAction, default=None,

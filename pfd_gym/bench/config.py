@@ -79,7 +79,7 @@ class BenchConfig:
     rank: int = 64
     window: int = 5
     alpha: float = 0.05
-    sigma: Any = "auto"  # "auto" (argmax of the in-distribution sweep) or a float, or {policy: float}
+    sigma: Any = "auto"  # "auto" (argmax of the in-distribution sweep), "preset" (the policy type's), a float, or {policy: ...}
     sigma_grid: dict[str, list[float]] | list[float] | None = None  # by policy type, or one for all; None: the policy type's (perturb.policy_types)
     sigma_sweep_policies: list[str] | None = None  # None: every policy
     sigma_sensitivity: bool = False  # also score the grid on the shifted sets (reported, never used to choose)
@@ -188,20 +188,24 @@ QUICK = BenchConfig(
     k_ablation=[],
 )
 
-#: docs/benchmark.md: both reference policies, the paper's 5 + 5 rollouts per
-#: task, 20 evaluation seeds per task and shift (80 per shift on mw4), the sigma
-#: sweep on in-distribution data for both policies, the K ablation.
+#: docs/benchmark.md, at the paper's set sizes: both reference policies; per task
+#: 5 reference and 13 calibration rollouts (52 calibration rollouts on mw4, so
+#: the conformal rank k = 51 is below N, as the paper's N = 50, k = 49) and 100
+#: evaluation seeds per shift (400 per shift; the paper has 500 per suite);
+#: sigma at each policy type's preset. The choice of sigma and the ablations
+#: (K, targets, aggregation) are separate runs on the same recordings: a config
+#: with the same sets and ``eval_per_task`` <= 100 reuses every shard of this one.
 FULL = BenchConfig(
     name="full",
     policies=["smolvla_{suite}", "act_{suite}"],
     suites=["mw4"],
     strengths=dict(STRENGTHS),
     ref_per_task=5,
-    cal_per_task=5,
-    eval_per_task=20,
-    sigma="auto",
-    sigma_sensitivity=True,
-    k_ablation=[2, 3, 4, 5],
+    cal_per_task=13,
+    eval_per_task=100,
+    sigma="preset",
+    sigma_sweep_policies=[],
+    k_ablation=[],
 )
 
 PRESETS = {"quick": QUICK, "full": FULL}

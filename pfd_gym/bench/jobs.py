@@ -97,7 +97,8 @@ def load_shard(path: str | Path, seeds=None) -> list[RecordedRollout]:
     return rollouts
 
 
-def make_env(params: dict):
+def make_env(params: dict, render_every: int = 1):
+    """The env of a recording shard; ``render_every``: the policy's camera cadence (it changes no frame it reads)."""
     import gymnasium as gym
 
     from ..envs import ENV_ID
@@ -110,6 +111,7 @@ def make_env(params: dict):
         image_size=params["image_size"],
         max_episode_steps=params["max_episode_steps"],
         terminate_on_success=not params.get("fixed_length", False),
+        render_every=render_every,
     )
 
 
@@ -149,7 +151,8 @@ def record(params: dict, out: Path) -> dict:
     from ..wrapper import PFDMonitorWrapper
 
     loaded = load_policy(params["policy"])
-    env = make_env(params)
+    # the policy reads the camera once per n_action_steps steps: render only those frames
+    env = make_env(params, render_every=int(getattr(loaded.policy.config, "n_action_steps", 1) or 1))
     recorder = Recorder(loaded.policy)
     wrapper = PFDMonitorWrapper(env, loaded.policy, recorder, threshold=math.inf)
     rollouts, summary = [], []

@@ -296,6 +296,8 @@ class Bench:
                 raw = [r[:n] for r, n in zip(self.raw_scores(run, spec, "none"), lengths)]
                 info["sweep"][repr(float(sigma))] = calibrate_and_evaluate(
                     cal, raw, failed, alpha=cfg.alpha, window=cfg.window)
+        if setting == "preset":
+            return float(preset), {**info, "chosen": float(preset), "rule": f"the {run.type} preset"}
         if setting != "auto":
             return float(setting), {**info, "chosen": float(setting), "rule": "fixed by the config"}
         aurocs = {float(s): v["auroc"] for s, v in info["sweep"].items() if not math.isnan(v["auroc"])}

@@ -78,6 +78,13 @@ class MetaWorldShiftEnv(gym.Env):
         env_factors: which parts the ``env`` shift changes, a subset of
             ``("table", "light", "camera")``.
         render_mode: only ``"rgb_array"``; `render()` returns the last frame.
+        render_every: render the camera at reset and then every ``render_every``
+            steps only; in between, ``pixels`` is the last rendered frame.  A
+            lerobot policy with action queues reads the camera once per
+            ``n_action_steps`` steps (at reset and every ``n_action_steps``
+            steps after), so with ``render_every = n_action_steps`` it sees the
+            very frames it would see with 1, at a fraction of the rendering
+            cost (about a third of a benchmark recording's time at 1).
 
     Observation: ``{"pixels": uint8 (H, W, 3), "agent_pos": float32 (4,)}`` with
     ``agent_pos`` = hand x, y, z and gripper opening (never object or goal state).
@@ -99,6 +106,7 @@ class MetaWorldShiftEnv(gym.Env):
         terminate_on_success: bool = True,
         env_factors: tuple[str, ...] | list[str] = ENV_FACTORS,
         render_mode: str | None = "rgb_array",
+        render_every: int = 1,
     ) -> None:
         super().__init__()
         self.task = check_task(task)
@@ -118,6 +126,9 @@ class MetaWorldShiftEnv(gym.Env):
         if render_mode not in (None, "rgb_array"):
             raise ValueError(f"render_mode must be 'rgb_array' or None, got {render_mode!r}")
         self.render_mode = render_mode
+        if int(render_every) < 1:
+            raise ValueError(f"render_every must be >= 1, got {render_every}")
+        self.render_every = int(render_every)
 
         self._mw = self._make_metaworld_env()
         self._base_hand_init = np.array(self._mw.hand_init_pos, dtype=np.float64)
@@ -302,8 +313,12 @@ class MetaWorldShiftEnv(gym.Env):
         return look
 
     def _observation(self) -> dict[str, np.ndarray]:
-        self._frame = self._renderer.render(self._mw.data, self.appearance.camera)
-        return {"pixels": self._frame, "agent_pos": self._state[:4].astype(np.float32)}
+        if self._steps % self.render_every == 0 or self._frame is None:
+            self._frame = self._renderer.render(self._mw.data, self.appearance.camera)
+            pixels = self._frame
+        else:
+            pixels = self._frame.copy()  # Gymnasium: a step's observation shares no array with the last one
+        return {"pixels": pixels, "agent_pos": self._state[:4].astype(np.float32)}
 
     def _info(self) -> dict[str, Any]:
         return {
