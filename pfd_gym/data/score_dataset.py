@@ -128,13 +128,18 @@ def _column(dataset, key: str, default=None) -> np.ndarray | None:
 
 
 def episode_success(dataset, from_all_successful: bool = False) -> list[bool | None]:
-    """Per episode: success (a frame with ``next.success``, no intervention), or None where unknown."""
+    """Per episode: success (a frame with ``next.success``, no intervention), or None where unknown.
+
+    ``from_all_successful`` counts every episode successful (expert demonstrations).
+    """
     n = dataset.meta.total_episodes
     episode = _column(dataset, "episode_index")
+    if from_all_successful:
+        return [True] * n
     success = _column(dataset, C.SUCCESS)
     intervention = _column(dataset, C.INTERVENTION)
     if success is None:
-        return [True if from_all_successful else None] * n
+        return [None] * n
     out = []
     for e in range(n):
         rows = episode == e
@@ -262,6 +267,24 @@ def _threshold(threshold, monitor, window: int) -> float:
     return resolve_threshold(threshold, monitor, window)
 
 
+def _check_calibratable(successes: list[bool | None], alpha: float) -> None:
+    """Refuse calibration before any replay when the dataset cannot give a threshold."""
+    from pfd_gym.calibration import min_calibration_rollouts
+
+    if all(s is None for s in successes):
+        raise ValueError(
+            "the dataset says nothing about success (no next.success column); pass all_successful=True "
+            "(--all-successful) if every episode succeeded"
+        )
+    n = sum(s is True for s in successes)
+    need = min_calibration_rollouts(alpha)
+    if n < need:
+        raise ValueError(
+            f"the dataset has {n} successful episodes (next.success, no intervention); split conformal at "
+            f"alpha={alpha} needs at least {need}. Record more successful in-distribution episodes or raise alpha"
+        )
+
+
 def score_dataset(
     root: str | Path,
     policy,
@@ -303,6 +326,8 @@ def score_dataset(
     if all_successful is None:
         all_successful = bool(_read_info(root, RECORD_INFO))  # pfd-record keeps successful episodes only
     successes = episode_success(dataset, all_successful)
+    if calibrate is not None:
+        _check_calibratable(successes, alpha)
     seeds_col = _column(dataset, C.EPISODE_SEED)
     reasons_col = _column(dataset, C.END_REASON)
     intervention = _column(dataset, C.INTERVENTION)
@@ -328,11 +353,6 @@ def score_dataset(
 
     record = None
     if calibrate is not None:
-        if not any(s is not None for s in successes):
-            raise ValueError(
-                "the dataset says nothing about success (no next.success column); pass all_successful=True "
-                "(--all-successful) if every episode succeeded"
-            )
         u_max = [e.max_score for e in episodes if e.success and e.score_trace]
         record = CalibrationRecord.from_scores(u_max, alpha, settings_for(mon, window), policy=describe_policy(loaded.policy))
         record.save(calibrate)
