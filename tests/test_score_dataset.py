@@ -137,3 +137,18 @@ def test_cli(images, tmp_path, capsys):
     # the monitor settings came from the collected dataset's meta/pfd_gym_collect.json
     assert info["monitor"] == OPTIONS.to_dict() and info["threshold"] == 0.0
     assert all(e["first_alarm"] == 1 for e in info["episodes"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("quality", ["near-lossless", "default"])
+def test_offline_scores_on_decoded_video_frames_are_close_to_the_live_ones(loaded, tmp_path, quality):
+    """Video is lossy (RGB -> YUV and back even at crf 0), so the replay is close, not equal; docs/data.md has the
+    numbers for smolvla_mw4."""
+    root = tmp_path / quality
+    live = run(root, loaded, episodes=1, steps=6, use_videos=True, video_quality=quality)
+    result = score(root, loaded)
+    agreement = result["live_agreement"]
+    assert agreement["frames"] == 6
+    assert 0 < agreement["max_rel_diff_raw"] < 0.2
+    (off,) = result["episodes"]
+    assert off["inference_frames"] == [0, 2, 4] and len(off["raw_score_trace"]) == len(live.episodes[0].raw_score_trace)
