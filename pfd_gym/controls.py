@@ -23,7 +23,8 @@ import numpy as np
 from .evaluation import calibrate_and_evaluate
 
 #: the keys of a metrics row that the null row averages over draws (the rest are the same in every draw)
-NULL_AVERAGED = ("auroc", "matched_auroc", "balanced_accuracy", "tpr", "tnr", "detection_time", "threshold")
+NULL_AVERAGED = ("auroc", "matched_auroc", "balanced_accuracy", "tpr", "tnr", "detection_time", "threshold",
+                 "matched_tpr", "matched_balanced_accuracy", "matched_detection_time")
 
 
 def length_control(traces: Sequence) -> list[np.ndarray]:

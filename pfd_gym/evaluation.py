@@ -13,7 +13,7 @@ import numpy as np
 from scipy import stats
 
 from .calibration import conformal_threshold
-from .metrics import matched_auroc, summarize
+from .metrics import matched_alarm_rates, matched_auroc, summarize
 from .scoring import sliding_window
 
 
@@ -38,9 +38,10 @@ def calibrate_and_evaluate(
     """Threshold from successful calibration rollouts, then every metric on the evaluation rollouts.
 
     The metrics are :func:`pfd_gym.metrics.summarize`'s; with ``groups`` (the
-    task of each evaluation rollout) also ``matched_auroc``, the
-    length-controlled AUROC of :func:`pfd_gym.metrics.matched_auroc` on the
-    same windowed traces.
+    task of each evaluation rollout) also the length-controlled metrics on the
+    same windowed traces: ``matched_auroc`` (:func:`pfd_gym.metrics.matched_auroc`)
+    and, at the same threshold, ``matched_tpr``, ``matched_balanced_accuracy``
+    and ``matched_detection_time`` (:func:`pfd_gym.metrics.matched_alarm_rates`).
 
     Example: u = 1 for 2 inferences on successes and for 8 on failures:
         >>> cal = [np.ones(n) for n in [2, 3, 2, 2] * 5]  # 20 successes of 2-3 inferences
@@ -54,6 +55,8 @@ def calibrate_and_evaluate(
     out = summarize(traces, failed, threshold)
     if groups is not None:
         out["matched_auroc"] = matched_auroc(traces, failed, groups, window=None)
+        rates = matched_alarm_rates(traces, failed, groups, threshold, window=None)
+        out.update({k: v for k, v in rates.items() if k.startswith("matched_")})
     return out
 
 

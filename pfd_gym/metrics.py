@@ -2,7 +2,8 @@
 
 Failures are the positive class.  ``rollout_scores`` are U_max per rollout,
 ``score_traces`` the per-inference U_t of each rollout; :func:`matched_auroc`
-takes raw u_t traces and a window, as :mod:`pfd_gym.evaluation` does.
+and :func:`matched_alarm_rates` (the length-controlled metrics) take raw u_t
+traces and a window, as :mod:`pfd_gym.evaluation` does.
 :func:`bootstrap_ci` and :func:`paired_bootstrap_pvalue` resample rollouts
 for intervals and paired comparisons of any of these metrics.
 """
@@ -145,6 +146,21 @@ def matched_auroc(traces, failed, groups, window: int | None = 5) -> float:
         >>> auroc([0.9, 0.4, 0.4, 0.6], [1, 1, 0, 0])  # the ordinary AUROC of the same U_max
         0.625
     """
+    running, lengths, failed, groups = _running_maxima(traces, failed, groups, window)
+    if not len(lengths):
+        return float("nan")
+    peak = running[np.arange(len(lengths)), lengths - 1]
+    total, pairs = 0.0, 0
+    for fails, succs in _pairs(failed, groups):
+        fail_max = running[fails[:, None], lengths[succs][None, :] - 1]  # (failures, successes): max_{t <= L_s} U^f
+        succ_max = peak[succs][None, :]
+        total += float((fail_max > succ_max).sum() + 0.5 * (fail_max == succ_max).sum())
+        pairs += fail_max.size
+    return total / pairs if pairs else float("nan")
+
+
+def _running_maxima(traces, failed, groups, window):
+    """(running maxima padded with their last value, lengths, failed, groups) of U_t traces."""
     failed = np.asarray(failed, dtype=bool).ravel()
     groups = np.asarray(groups).ravel()
     if not len(traces) == len(failed) == len(groups):
@@ -156,26 +172,67 @@ def matched_auroc(traces, failed, groups, window: int | None = 5) -> float:
     if len(lengths) and lengths.min() == 0:
         raise ValueError(f"rollout {int(np.argmin(lengths))} has no inferences: it has no windowed maximum to compare")
     if not len(lengths):
-        return float("nan")
+        return np.zeros((0, 0)), lengths, failed, groups
     flat = np.concatenate(scores)
     if np.isnan(flat).any():
         raise ValueError(f"rollout {int(np.flatnonzero([np.isnan(u).any() for u in scores])[0])}'s scores contain NaN")
-    # running maximum of every rollout (rows), held at its last value past its end (-inf padding)
     running = np.full((len(scores), int(lengths.max())), -np.inf)
     running[np.arange(running.shape[1]) < lengths[:, None]] = flat
     np.maximum.accumulate(running, axis=1, out=running)
-    peak = running[np.arange(len(scores)), lengths - 1]
-    total, pairs = 0.0, 0
+    return running, lengths, failed, groups
+
+
+def _pairs(failed, groups):
+    """(failure indices, success indices) of every group that has both."""
     for group in np.unique(groups):
         fails = np.flatnonzero((groups == group) & failed)
         succs = np.flatnonzero((groups == group) & ~failed)
-        if not len(fails) or not len(succs):
-            continue
-        fail_max = running[fails[:, None], lengths[succs][None, :] - 1]  # (failures, successes): max_{t <= L_s} U^f
-        succ_max = peak[succs][None, :]
-        total += float((fail_max > succ_max).sum() + 0.5 * (fail_max == succ_max).sum())
-        pairs += fail_max.size
-    return total / pairs if pairs else float("nan")
+        if len(fails) and len(succs):
+            yield fails, succs
+
+
+def matched_alarm_rates(traces, failed, groups, threshold: float, window: int | None = 5) -> dict[str, float]:
+    """Alarm metrics at a threshold, length-controlled as :func:`matched_auroc` is.
+
+    Over the same (failure f, success s) pairs of one group, the failure
+    counts as detected in the pair when it raised an alarm (U_t > threshold)
+    within its first L_s inferences, L_s the success's length: by the time the
+    successful episode was over.  ``matched_tpr`` is the mean over pairs;
+    ``tnr`` the share of successes with no alarm at all (a success is always
+    seen whole); ``matched_balanced_accuracy`` their mean, 1/2 in expectation
+    for a score that carries no information about the outcome (when every
+    failure lasts at least as long as the successes it is paired with);
+    ``matched_detection_time`` the mean of 100 * t_det / L_s over detected
+    pairs.  NaN where a rate has nothing to count.
+
+    Example (the traces of :func:`matched_auroc`'s example, threshold 0.35):
+        >>> f1, f2 = [0.1, 0.3, 0.2, 0.9], [0.3, 0.4]
+        >>> s1, s2 = [0.2, 0.4, 0.1], [0.4, 0.2, 0.6, 0.1, 0.1]
+        >>> # f1 alarms at t = 4: within L = 5 (s2), not L = 3 (s1); f2 alarms at t = 2: within both
+        >>> out = matched_alarm_rates([f1, f2, s1, s2], [1, 1, 0, 0], ["a"] * 4, 0.35, window=None)
+        >>> out["matched_tpr"], out["tnr"], out["matched_balanced_accuracy"]  # 3 of 4 pairs; both successes alarm
+        (0.75, 0.0, 0.375)
+        >>> round(out["matched_detection_time"], 2)  # (100 * 4/5 + 100 * 2/3 + 100 * 2/5) / 3
+        62.22
+    """
+    running, lengths, failed, groups = _running_maxima(traces, failed, groups, window)
+    succ = ~failed
+    tnr = float((running[succ, lengths[succ] - 1] <= threshold).mean()) if succ.any() else float("nan")
+    hits, pairs, times = 0, 0, []
+    for fails, succs in _pairs(failed, groups):
+        detected = running[fails[:, None], lengths[succs][None, :] - 1] > threshold  # (failures, successes)
+        hits += int(detected.sum())
+        pairs += detected.size
+        first = np.argmax(running[fails] > threshold, axis=1) + 1  # 1-based first alarm (0 hits: masked below)
+        t = 100.0 * first[:, None] / lengths[succs][None, :]
+        times.extend(t[detected].tolist())
+    tpr = hits / pairs if pairs else float("nan")
+    return {
+        "matched_tpr": tpr,
+        "tnr": tnr,
+        "matched_balanced_accuracy": (tpr + tnr) / 2,
+        "matched_detection_time": float(np.mean(times)) if times else float("nan"),
+    }
 
 
 # ---------------------------------------------------------------- bootstrap intervals and paired tests

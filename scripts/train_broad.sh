@@ -7,7 +7,8 @@
 #
 #   setsid nohup bash scripts/train_broad.sh > /dev/null 2>&1 < /dev/null &
 #
-# Runs at the lowest priority (nice 19) with 2 torch threads and OMP_WAIT_POLICY=PASSIVE.
+# Runs at the lowest priority (nice 19, also its session's autogroup) with 2 torch threads and
+# OMP_WAIT_POLICY=PASSIVE.
 # Logs: $HOME_DIR/train.log (training, appended per segment) and $HOME_DIR/record.log.
 # Settings (environment variables, defaults below): DATA, HOME_DIR, STEPS, SAVE_FREQ,
 # EPISODES, PY.
@@ -24,6 +25,10 @@ SAVE_FREQ=${SAVE_FREQ:-100}  # a checkpoint every few minutes
 EPISODES=${EPISODES:-150}    # demonstrations per task
 
 export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE TOKENIZERS_PARALLELISM=false
+# With the kernel's autogroup scheduling (on by default in desktop and many server kernels),
+# nice acts only within a session: a job started with setsid competes as an equal with every
+# other session however niced. Lowering the session's own autogroup makes nice mean "yield".
+[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
 mkdir -p "$HOME_DIR"
 exec 9> "$HOME_DIR/lock"
 if ! flock -n 9; then

@@ -16,7 +16,7 @@ import torch
 from pfd_gym.bench import QUICK, BenchConfig, run_benchmark
 from pfd_gym.bench.config import STRENGTHS, eval_seed, id_seed
 from pfd_gym.bench.jobs import load_shard
-from pfd_gym.bench.report import PAPER, main_table
+from pfd_gym.bench.report import PAPER, main_table, plain_table
 from pfd_gym.bench.protocol import Bench
 from pfd_gym.monitors import MONITORS, score_rollouts
 from pfd_gym.seeds import BENCH_EVAL_SEED_BASE, BENCH_ID_SEED_BASE, SEEDS_PER_TASK
@@ -248,30 +248,44 @@ def test_too_few_calibration_rollouts_are_refused_naming_the_minimum():
 
 
 def test_table_marks_best_and_second_and_the_parenthesis_rule_and_never_ranks_a_control():
-    def row(a, m, b, d, tpr=0.8, tnr=0.8):
-        return {"auroc": a, "matched_auroc": m, "balanced_accuracy": b, "detection_time": d, "tpr": tpr, "tnr": tnr}
+    def row(a, m, b, d, tpr=0.8, tnr=0.8, mb=None, md=None, mtpr=None):
+        return {"auroc": a, "matched_auroc": m, "balanced_accuracy": b, "detection_time": d, "tpr": tpr, "tnr": tnr,
+                "matched_balanced_accuracy": b if mb is None else mb, "matched_detection_time": d if md is None else md,
+                "matched_tpr": tpr if mtpr is None else mtpr}
 
-    def avg(a, m, b, d):
-        return {"auroc": a, "matched_auroc": m, "balanced_accuracy": b, "detection_time": d}
+    def avg(a, m, b, d, mb=None, md=None):
+        return {"auroc": a, "matched_auroc": m, "balanced_accuracy": b, "detection_time": d,
+                "matched_balanced_accuracy": b if mb is None else mb, "matched_detection_time": d if md is None else md}
 
     run = {
         "shifts": ["pos"],
         "methods": {
-            "pfd": {"metrics": {"pos": row(0.9, 0.6, 0.8, 40.0)}, "average": avg(0.9, 0.6, 0.8, 40.0)},
-            "sampling": {"metrics": {"pos": row(0.8, 0.55, 0.7, 30.0, tpr=0.3)},
-                         "average": avg(0.8, 0.55, 0.7, float("nan"))},
-            "rnd": {"metrics": {"pos": row(0.7, 0.65, 0.75, 50.0)}, "average": avg(0.7, 0.65, 0.75, 50.0)},
+            "pfd": {"metrics": {"pos": row(0.9, 0.6, 0.8, 40.0, mb=0.6, md=20.0)},
+                    "average": avg(0.9, 0.6, 0.8, 40.0, mb=0.6, md=20.0)},
+            "sampling": {"metrics": {"pos": row(0.8, 0.55, 0.7, 30.0, tpr=0.3, mb=0.55, md=10.0)},
+                         "average": avg(0.8, 0.55, 0.7, float("nan"), mb=0.55, md=float("nan"))},
+            "rnd": {"metrics": {"pos": row(0.7, 0.65, 0.75, 50.0, mb=0.52, md=30.0)},
+                    "average": avg(0.7, 0.65, 0.75, 50.0, mb=0.52, md=30.0)},
         },
-        "controls": {"length": {"metrics": {"pos": row(1.0, 0.5, 0.9, 10.0)}, "average": avg(1.0, 0.5, 0.9, 10.0)}},
+        "controls": {"length": {"metrics": {"pos": row(1.0, 0.5, 0.9, 10.0, mb=0.5, md=5.0)},
+                                "average": avg(1.0, 0.5, 0.9, 10.0, mb=0.5, md=5.0)}},
         "not_applicable": {"ace": "deterministic"},
     }
+    # the headline: length-controlled metrics
     lines = main_table(run, ["pfd", "sampling", "ace", "rnd"]).splitlines()
-    assert lines[0].startswith("| method | pos AUROC | pos matched | pos Bal.Acc. | pos Det.T. | Avg AUROC |")
-    assert lines[2].startswith("| PFD | **0.900** | <u>0.600</u> | **0.800** | **40.00** |")
-    assert lines[3].startswith("| Sampling | <u>0.800</u> | 0.550 | 0.700 | (30.00) |")  # TPR < 0.4: no mark
+    assert lines[0].startswith("| method | pos matched AUROC | pos matched Bal.Acc. | pos matched Det.T. | Avg matched AUROC |")
+    assert lines[2].startswith("| PFD | <u>0.600</u> | **0.600** | **20.00** |")
+    assert lines[3].startswith("| Sampling | 0.550 | <u>0.550</u> | (10.00) |")  # matched TPR < 0.4: no mark
     assert lines[4].startswith("| ACE | n/a |")
-    assert lines[5].startswith("| RND | 0.700 | **0.650** | <u>0.750</u> | <u>50.00</u> |")
-    assert lines[6].startswith("| *length* (control) | 1.000 | 0.500 | 0.900 | 10.00 |")  # better, never marked
+    assert lines[5].startswith("| RND | **0.650** | 0.520 | <u>30.00</u> |")  # a lower detection time is better
+    assert lines[6].startswith("| *length* (control) | 0.500 | 0.500 | 5.00 |")  # never marked
+    # the paper's metrics, confounded by length, in their own table
+    lines = plain_table(run, ["pfd", "sampling", "ace", "rnd"]).splitlines()
+    assert lines[0].startswith("| method | pos AUROC | pos Bal.Acc. | pos Det.T. | Avg AUROC |")
+    assert lines[2].startswith("| PFD | **0.900** | **0.800** | **40.00** |")
+    assert lines[3].startswith("| Sampling | <u>0.800</u> | 0.700 | (30.00) |")  # TPR < 0.4: no mark
+    assert lines[5].startswith("| RND | 0.700 | <u>0.750</u> | <u>50.00</u> |")
+    assert lines[6].startswith("| *length* (control) | 1.000 | 0.900 | 10.00 |")  # better, never marked
     assert PAPER["average"]["pfd"]["auroc"] == 0.866
 
 
@@ -361,10 +375,12 @@ def test_every_table_carries_the_controls_through_the_same_path(mini):
         members = run.sets[shift]
         failed = [not m.success for m in members]
         assert got["auroc"] == pytest.approx(auroc_by_hand([m.inferences for m in members], failed), nan_ok=True)
-        assert "matched_auroc" in got and "matched_auroc" in results["policies"][KEY]["methods"]["pfd"]["metrics"][shift]
+        for key in ("matched_auroc", "matched_balanced_accuracy", "matched_tpr"):
+            assert key in got and key in results["policies"][KEY]["methods"]["pfd"]["metrics"][shift]
         low, high = controls["null"]["metrics"][shift]["auroc_range"]
         assert low is None or low <= controls["null"]["metrics"][shift]["auroc"] <= high
-    assert "*length* (control)" in main_table(results["policies"][KEY], list(results["config"]["methods"]))
+    for table in (main_table, plain_table):
+        assert "*length* (control)" in table(results["policies"][KEY], list(results["config"]["methods"]))
 
 
 def test_the_held_out_false_alarm_rate_counts_in_distribution_successes_above_the_threshold(mini):

@@ -133,6 +133,40 @@ def test_calibrate_and_evaluate_adds_the_matched_auroc_only_with_groups():
     assert out["auroc"] == 1.0  # U_max 1, 2 against 0.2, 0.1
 
 
+def test_matched_alarm_metrics_are_one_half_for_the_null_and_near_one_for_an_informative_score():
+    """The length-controlled balanced accuracy at the conformal threshold: the clock gives the null
+    a balanced accuracy above 1/2, the matched one stays at 1/2; a score higher in failures at
+    every step reaches about 1."""
+    cal, lengths, failed, groups = minibench(seed=3)
+    out = evaluate_with_controls([np.zeros(n) for n in cal], [np.zeros(n) for n in lengths], failed, groups,
+                                 draws=400, seed=1)
+    null = out["null"]["mean"]
+    assert null["balanced_accuracy"] > 0.55  # longer failures reach the threshold more often
+    assert null["matched_balanced_accuracy"] == pytest.approx(0.5, abs=0.015)
+    assert out["null"]["low"]["matched_balanced_accuracy"] < 0.5 < out["null"]["high"]["matched_balanced_accuracy"]
+    assert out["length"]["matched_tpr"] <= 1 - out["length"]["tnr"] + 1e-12  # never alarms more than a success
+    rng = np.random.default_rng(8)
+    calibration = [rng.random(n) for n in cal]
+    evaluation = [rng.random(n) + 2 * f for n, f in zip(lengths, failed)]  # above every calibration U_t
+    row = evaluate_with_controls(calibration, evaluation, failed, groups, draws=2)["method"]
+    assert row["matched_tpr"] == 1.0 and row["tnr"] >= 0.9 and row["matched_balanced_accuracy"] >= 0.95
+    assert row["matched_detection_time"] > 0
+
+
+def test_matched_alarm_rates_by_hand():
+    from pfd_gym.metrics import matched_alarm_rates
+
+    # U traces (no window); threshold 0.5. Failures f1 (alarm at t=3), f2 (never); successes s1 (L=2, no
+    # alarm), s2 (L=4, alarm at t=4). Pairs: (f1,s1) no (3 > 2), (f1,s2) yes at 3/4, (f2,*) no.
+    f1, f2, s1, s2 = [0.1, 0.2, 0.9, 0.1, 0.1], [0.1] * 6, [0.1, 0.3], [0.1, 0.1, 0.1, 0.7]
+    out = matched_alarm_rates([f1, f2, s1, s2], [1, 1, 0, 0], ["t"] * 4, 0.5, window=None)
+    assert out == {"matched_tpr": 0.25, "tnr": 0.5, "matched_balanced_accuracy": 0.375,
+                   "matched_detection_time": 75.0}
+    # pairs only within a group: s2 in another group leaves (f1,s1), (f2,s1): no detection
+    out = matched_alarm_rates([f1, f2, s1, s2], [1, 1, 0, 0], ["a", "a", "a", "b"], 0.5, window=None)
+    assert out["matched_tpr"] == 0.0 and math.isnan(out["matched_detection_time"])
+
+
 # ---------------------------------------------------------------- held-out false-alarm rate
 
 

@@ -262,7 +262,7 @@ class Bench:
             )
             out["length"][shift] = rows["length"]
             null = dict(rows["null"]["mean"])
-            for key in ("auroc", "matched_auroc"):
+            for key in ("auroc", "matched_auroc", "matched_balanced_accuracy"):
                 null[f"{key}_range"] = [rows["null"]["low"].get(key), rows["null"]["high"].get(key)]
             out["null"][shift] = null
         return out

@@ -39,14 +39,18 @@ def _nanmean(values) -> float:
 
 
 def average(metrics: dict[str, dict], shifts) -> dict[str, float]:
-    """Mean over shifts of AUROC and balanced accuracy; detection time over reportable shifts only."""
+    """Mean over shifts of the AUROCs and balanced accuracies; detection times over reportable shifts only."""
     rows = [metrics[s] for s in shifts if s in metrics]
     dts = [r["detection_time"] for r in rows if detection_time_is_reportable(r["tpr"], r["tnr"])]
+    matched_dts = [r.get("matched_detection_time", float("nan")) for r in rows
+                   if detection_time_is_reportable(r.get("matched_tpr", float("nan")), r["tnr"])]
     return {
         "auroc": _nanmean(r["auroc"] for r in rows),
         "matched_auroc": _nanmean(r.get("matched_auroc", float("nan")) for r in rows),
         "balanced_accuracy": _nanmean(r["balanced_accuracy"] for r in rows),
+        "matched_balanced_accuracy": _nanmean(r.get("matched_balanced_accuracy", float("nan")) for r in rows),
         "detection_time": _nanmean(dts),
+        "matched_detection_time": _nanmean(matched_dts),
         "detection_time_shifts": len([d for d in dts if not math.isnan(d)]),
         "shifts": [s for s in shifts if s in metrics],
     }
@@ -114,50 +118,90 @@ def _label(method: str) -> dict:
 CONTROL_LABELS = {"length": "*length* (control)", "null": "*null* (control)"}
 
 
-def main_table(run: dict, methods: list[str]) -> str:
-    """Per shift AUROC / matched AUROC / Bal. Acc. / Det. Time for every method and both controls, then the averages.
+def _matched_dt_cell(row: dict) -> dict:
+    value, tpr, tnr = row.get("matched_detection_time", float("nan")), row.get("matched_tpr", float("nan")), row["tnr"]
+    text = format_detection_time(value, tpr, tnr)
+    ok = text != "-" and not text.startswith("(")
+    return {"text": text, "rank_value": round(value, 2) if ok else None}
 
-    The controls are never ranked: a method is worth reading only where it beats them.
+
+def _rows(run: dict, methods: list[str], cells, width: int) -> list[list[dict]]:
+    """One row per method (n/a where it does not apply), then the control rows, never ranked."""
+    rows = []
+    for method in methods:
+        if method in run.get("not_applicable", {}):
+            rows.append([_label(method)] + [{"text": "n/a", "rank_value": None}] * width)
+        elif method in run["methods"]:
+            rows.append([_label(method)] + cells(run["methods"][method], True))
+    for name, control in run.get("controls", {}).items():
+        rows.append([{"text": CONTROL_LABELS.get(name, name), "rank_value": None}] + cells(control, False))
+    return rows
+
+
+def _unranked(cell: dict, rankable: bool) -> dict:
+    return cell if rankable else {**cell, "rank_value": None}
+
+
+def main_table(run: dict, methods: list[str]) -> str:
+    """The headline: per shift the length-controlled metrics (matched AUROC, matched balanced
+    accuracy at the conformal threshold, matched detection time), then their averages, for every
+    method and both controls.  The controls are never ranked: a method is worth reading only
+    where it beats them.
     """
     shifts = run["shifts"]
     header = ["method"]
     for s in shifts:
-        header += [f"{s} AUROC", f"{s} matched", f"{s} Bal.Acc.", f"{s} Det.T."]
-    header += ["Avg AUROC", "Avg matched", "Avg Bal.Acc.", "Avg Det.T."]
-    directions: list[bool | None] = [None] + [True, True, True, False] * (len(shifts) + 1)
+        header += [f"{s} matched AUROC", f"{s} matched Bal.Acc.", f"{s} matched Det.T."]
+    header += ["Avg matched AUROC", "Avg matched Bal.Acc.", "Avg matched Det.T."]
+    directions: list[bool | None] = [None] + [True, True, False] * (len(shifts) + 1)
 
     def cells(m: dict, rankable: bool) -> list[dict]:
         row = []
         for s in shifts:
             r = m["metrics"][s]
-            dt = _dt_cell(r)
-            row += [_cell(r["auroc"], rankable=rankable), _cell(r.get("matched_auroc"), rankable=rankable),
-                    _cell(r["balanced_accuracy"], rankable=rankable), dt if rankable else {**dt, "rank_value": None}]
+            row += [_cell(r.get("matched_auroc"), rankable=rankable),
+                    _cell(r.get("matched_balanced_accuracy"), rankable=rankable),
+                    _unranked(_matched_dt_cell(r), rankable)]
         a = m["average"]
-        return row + [_cell(a["auroc"], rankable=rankable), _cell(a.get("matched_auroc"), rankable=rankable),
-                      _cell(a["balanced_accuracy"], rankable=rankable), _cell(a["detection_time"], 2, rankable)]
+        return row + [_cell(a.get("matched_auroc"), rankable=rankable),
+                      _cell(a.get("matched_balanced_accuracy"), rankable=rankable),
+                      _cell(a.get("matched_detection_time"), 2, rankable)]
 
-    rows = []
-    for method in methods:
-        if method in run.get("not_applicable", {}):
-            rows.append([_label(method)] + [{"text": "n/a", "rank_value": None}] * (4 * len(shifts) + 4))
-            continue
-        if method not in run["methods"]:
-            continue
-        rows.append([_label(method)] + cells(run["methods"][method], rankable=True))
-    for name, control in run.get("controls", {}).items():
-        rows.append([{"text": CONTROL_LABELS.get(name, name), "rank_value": None}] + cells(control, rankable=False))
-    return _table(header, rows, directions)
+    return _table(header, _rows(run, methods, cells, 3 * len(shifts) + 3), directions)
+
+
+def plain_table(run: dict, methods: list[str]) -> str:
+    """The paper's metrics as they are (AUROC, balanced accuracy, detection time): confounded by episode length."""
+    shifts = run["shifts"]
+    header = ["method"]
+    for s in shifts:
+        header += [f"{s} AUROC", f"{s} Bal.Acc.", f"{s} Det.T."]
+    header += ["Avg AUROC", "Avg Bal.Acc.", "Avg Det.T."]
+    directions: list[bool | None] = [None] + [True, True, False] * (len(shifts) + 1)
+
+    def cells(m: dict, rankable: bool) -> list[dict]:
+        row = []
+        for s in shifts:
+            r = m["metrics"][s]
+            row += [_cell(r["auroc"], rankable=rankable), _cell(r["balanced_accuracy"], rankable=rankable),
+                    _unranked(_dt_cell(r), rankable)]
+        a = m["average"]
+        return row + [_cell(a["auroc"], rankable=rankable), _cell(a["balanced_accuracy"], rankable=rankable),
+                      _cell(a["detection_time"], 2, rankable)]
+
+    return _table(header, _rows(run, methods, cells, 3 * len(shifts) + 3), directions)
 
 
 def null_ranges(run: dict) -> str:
-    """One line: the 95% range of the null control's AUROC and matched AUROC per shift."""
+    """One line: the 95% range of the null control's matched AUROC, matched balanced accuracy and AUROC per shift."""
     null = run.get("controls", {}).get("null", {}).get("metrics", {})
     parts = []
     for s in run["shifts"]:
         r = null.get(s, {})
         a, m = r.get("auroc_range", [None, None]), r.get("matched_auroc_range", [None, None])
-        parts.append(f"`{s}` AUROC {_fmt(a[0])}-{_fmt(a[1])}, matched {_fmt(m[0])}-{_fmt(m[1])}")
+        b = r.get("matched_balanced_accuracy_range", [None, None])
+        parts.append(f"`{s}` matched AUROC {_fmt(m[0])}-{_fmt(m[1])}, matched Bal.Acc. {_fmt(b[0])}-{_fmt(b[1])}, "
+                     f"AUROC {_fmt(a[0])}-{_fmt(a[1])}")
     return "95% range of the null control across its draws: " + "; ".join(parts) + "." if parts else ""
 
 
@@ -324,11 +368,16 @@ def markdown(results: dict, command: str | None = None) -> str:
         + ("; **labels by seed parity (a protocol test: the numbers mean nothing)**"
            if cfg["label_rule"] == "seed_parity" else "") + ".",
         "",
-        "Bold: best, underlined: second (by the shown value); detection time (% of the episode's inferences at "
-        "the first alarm, lower is earlier) in parentheses and left out of the average when TPR < 0.4 or "
-        "TNR < 0.4; n/a: the method does not apply (Sampling and ACE need a stochastic policy). "
-        "*matched*: the length-controlled AUROC (docs/method.md item 10: each failure against each success of "
-        "the same task over the success's length; 0.5 for any score without information about the outcome). "
+        "The headline metrics are length-controlled (docs/method.md item 10): each failure is paired with each "
+        "success of the same task and seen over the success's length L only. *matched AUROC*: the share of "
+        "pairs in which the failure's windowed maximum over its first L inferences is higher; *matched "
+        "Bal.Acc.*: the mean of the matched TPR (pairs in which the failure alarmed within its first L "
+        "inferences, at the conformal threshold) and the TNR (successes that never alarmed); *matched Det.T.*: "
+        "100 x first alarm / L over detected pairs. Both are 0.5 for any score without information about the "
+        "outcome, whatever the episode lengths. "
+        "Bold: best, underlined: second (by the shown value); a detection time is in parentheses and left out "
+        "of the average when its TPR < 0.4 or TNR < 0.4; n/a: the method does not apply (Sampling and ACE need "
+        "a stochastic policy). "
         "The two control rows go through the same window, threshold and metrics: *length* scores a rollout by "
         "its number of inferences, *null* is an i.i.d. score (mean of "
         f"{cfg.get('null_draws', 200)} draws); they are never ranked. A method carries information beyond "
@@ -340,7 +389,13 @@ def markdown(results: dict, command: str | None = None) -> str:
         out += [f"## {key}", "",
                 f"Policy `{run['policy']}` ({run['policy_type']}), suite `{run['suite']}` "
                 f"({', '.join(run['tasks'])}); PFD sigma = {run['sigma']:g} ({sel['rule']}).", ""]
-        out += ["### Failure detection under shift", "", main_table(run, methods), "", null_ranges(run), ""]
+        out += ["### Failure detection under shift (length-controlled)", "", main_table(run, methods), "",
+                null_ranges(run), ""]
+        out += ["### The paper's metrics as they are (confounded by episode length)", "",
+                "AUROC of U_max, balanced accuracy at the conformal threshold, detection time (% of the episode's "
+                "inferences at the first alarm) over whole episodes: a failure runs to the time limit and so has "
+                "more inferences to peak on than a success; compare with the control rows.", "",
+                plain_table(run, methods), ""]
         out += ["### 95% bootstrap intervals, and paired p-values of PFD's matched AUROC above each method's", "",
                 f"Rollouts resampled with replacement within class (and within task for the matched AUROC), "
                 f"{cfg.get('n_boot', 1000)} resamples; the threshold stays fixed. p(PFD > it): one-sided paired "
