@@ -457,3 +457,17 @@ def test_sigma_preset_takes_the_policy_types_default_without_a_sweep(mini):
 
     assert _sigma("preset") == "preset" and _sigma("smolvla_mw4=preset,act_mw4=0.2") == {
         "smolvla_mw4": "preset", "act_mw4": 0.2}
+
+
+def test_fixed_length_runs_every_episode_to_the_limit_and_reports_what_follows_success(tmp_path):
+    config = MINI.replace(fixed_length=True, methods=["pfd"], k_ablation=[], sigma=0.1, sigma_sweep_policies=[],
+                          sigma_sensitivity=False, figures=False, shifts=["none", "pos"])
+    results = run_benchmark(config, tmp_path, workers=1, progress=False)
+    summaries = [json.loads(p.read_text()) for p in (tmp_path / "rec").rglob("*.json")]
+    rollouts = [r for s in summaries for r in s["rollouts"]]
+    assert rollouts and all(r["steps"] == config.max_episode_steps for r in rollouts)
+    for r in rollouts:  # the untrained policy never succeeds: no first success, nothing kept
+        assert r["first_success_step"] is None and r["final_success"] is False and r["success_kept"] is None
+    after = results["policies"][KEY]["after_success"]
+    assert set(after) == {"none", "pos"} and all(a["successes"] == 0 for a in after.values())
+    assert all(a["u_failures"] > 0 for a in after.values())  # every rollout's U_t counted with the failures

@@ -115,8 +115,13 @@ def make_env(params: dict, render_every: int = 1):
     )
 
 
-def run_episode(wrapper, loaded, recorder: Recorder, seed: int, frames: list | None = None):
-    """One closed-loop episode under the recorder; (env success, steps, last info)."""
+def run_episode(wrapper, loaded, recorder: Recorder, seed: int, frames: list | None = None,
+                successes: list | None = None):
+    """One closed-loop episode under the recorder; (env success, steps, last info).
+
+    ``successes`` receives the env's ``is_success`` of every step (what a
+    fixed-length episode does after its first success).
+    """
     from ..policies import to_policy_batch
 
     policy, pre, post = loaded.policy, loaded.preprocessor, loaded.postprocessor
@@ -134,6 +139,8 @@ def run_episode(wrapper, loaded, recorder: Recorder, seed: int, frames: list | N
         obs, _, terminated, truncated, info = wrapper.step(action[0].cpu().numpy())
         steps += 1
         success = success or bool(info["is_success"])
+        if successes is not None:
+            successes.append(bool(info["is_success"]))
         if frames is not None and info[prefix] > count:  # this step's action came from a new inference
             frames.extend([pixels] * (info[prefix] - count))
         count = info[prefix]
@@ -159,7 +166,13 @@ def record(params: dict, out: Path) -> dict:
     try:
         for seed in params["seeds"]:
             frames: list[np.ndarray] = []
-            env_success, steps, _ = run_episode(wrapper, loaded, recorder, int(seed), frames)
+            flags: list[bool] = []
+            env_success, steps, _ = run_episode(wrapper, loaded, recorder, int(seed), frames, flags)
+            # after the first success (fixed-length episodes go on): the share of steps still successful
+            first = flags.index(True) + 1 if env_success else None
+            after = flags[first:] if first is not None else []
+            outcome = {"first_success_step": first, "final_success": bool(flags[-1]) if flags else False,
+                       "success_kept": float(np.mean(after)) if after else None}
             success = label(params["label_rule"], int(seed), env_success)
             rollout = recorder.finish(
                 success=success,
@@ -169,6 +182,7 @@ def record(params: dict, out: Path) -> dict:
                 strength=params["strength"],
                 env_success=bool(env_success),
                 steps=steps,
+                **outcome,
                 frames=torch.from_numpy(np.stack(frames)) if frames else torch.zeros(0, dtype=torch.uint8),
             )
             if len(rollout.inferences) != len(frames):
@@ -176,7 +190,7 @@ def record(params: dict, out: Path) -> dict:
             _compress(rollout)
             rollouts.append(rollout)
             summary.append({"seed": int(seed), "success": success, "env_success": bool(env_success),
-                            "steps": steps, "inferences": len(rollout.inferences)})
+                            "steps": steps, "inferences": len(rollout.inferences), **outcome})
     finally:
         wrapper.close()
     _atomic(out, lambda tmp: save_rollouts(rollouts, tmp))

@@ -383,9 +383,44 @@ class Bench:
                 repr(float(s)): {sh: v["auroc"] for sh, v in self.metrics(run, spec, shifted).items()}
                 for s, spec in zip(grid, specs)
             }
+        if cfg.fixed_length and "pfd" in main:
+            result["after_success"] = self.after_success(run, main["pfd"], shifts)
         if "pfd" in main:  # the figure's data, kept in the results with or without the figure
             result["curves"] = self.curves(run, main["pfd"], shifts)
         return result
+
+    def after_success(self, run: PolicyRun, spec: dict, shifts: list[str]) -> dict[str, dict]:
+        """Fixed-length episodes: what the policy does after its first success, and the scores then.
+
+        Per shift, over the successful rollouts: the mean share of steps after
+        the first success at which the task is still achieved, the share still
+        successful at the last step, and the mean windowed U_t of ``spec``
+        (PFD) over the inferences up to the first success and after it, beside
+        the failures' mean U_t.
+        """
+        from ..evaluation import windowed
+
+        out = {}
+        for shift in shifts:
+            members = run.sets[shift]
+            traces = windowed(self.raw_scores(run, spec, shift), self.config.window)
+            kept, final, before, after, failures = [], [], [], [], []
+            for m, U in zip(members, traces):
+                record = m.shard.summary.get(m.seed, {})
+                first = record.get("first_success_step")
+                if not m.success or first is None:
+                    failures.extend(U.tolist())
+                    continue
+                final.append(bool(record.get("final_success")))
+                if record.get("success_kept") is not None:
+                    kept.append(record["success_kept"])
+                cut = (int(first) - 1) * len(U) // max(int(record.get("steps") or len(U)), 1) + 1
+                before.extend(U[:cut].tolist())
+                after.extend(U[cut:].tolist())
+            mean = lambda v: float(np.mean(v)) if v else float("nan")  # noqa: E731
+            out[shift] = {"successes": len(final), "success_kept": mean(kept), "final_success": mean(final),
+                          "u_before": mean(before), "u_after": mean(after), "u_failures": mean(failures)}
+        return out
 
     def curves(self, run: PolicyRun, spec: dict, shifts: list[str]) -> list[dict]:
         """Score curves of a few failures (one per shift in turn) for the figure."""

@@ -256,6 +256,19 @@ def none_table(run: dict, methods: list[str]) -> str | None:
     return _table(header, rows, [None, True, True, None, None, False])
 
 
+def after_success_table(run: dict) -> str | None:
+    """Fixed-length runs: whether the task stays achieved after the first success, and PFD's U_t before and after."""
+    rows = run.get("after_success")
+    if not rows:
+        return None
+    lines = ["| shift | successes | steps after the first success still successful | successful at the end "
+             "| PFD mean U_t up to the first success | after it | in failures |", "|---|---|---|---|---|---|---|"]
+    for shift, r in rows.items():
+        lines.append(f"| {shift} | {r['successes']} | {_fmt(r['success_kept'], 2)} | {_fmt(r['final_success'], 2)} "
+                     f"| {_fmt(r['u_before'], 4)} | {_fmt(r['u_after'], 4)} | {_fmt(r['u_failures'], 4)} |")
+    return "\n".join(lines)
+
+
 def sets_table(run: dict) -> str:
     header = ["set", "strength", "rollouts", "successes", "failures", "success rate"]
     rows = []
@@ -408,6 +421,9 @@ def markdown(results: dict, command: str | None = None) -> str:
         if t:
             out += ["### Conformal false alarms on held-out in-distribution successes (at most alpha up to "
                     "sampling error)", "", t, ""]
+        t = after_success_table(run)
+        if t:
+            out += ["### After success (fixed-length episodes run on to the time limit)", "", t, ""]
         out += ["### Sets", "", sets_table(run), ""]
         t = k_table(run)
         if t:
