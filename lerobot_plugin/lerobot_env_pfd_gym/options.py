@@ -36,6 +36,10 @@ class MonitorConfig:
     record_reference: str | None = None
     # End an episode at its first alarm (one monitor and a threshold).
     terminate_on_alarm: bool = False
+    # Score off the critical path (--monitor.async=true): the executed chunk comes back at the unmonitored
+    # latency and the other variants run in a worker thread; same actions, same scores (pfd, sampling, ace).
+    # `async` is a Python keyword, so the field is `asynchronous` and --monitor.async is mapped onto it.
+    asynchronous: bool = False
     # ACE: the env's action scale for delta actions (Meta-World: 0.01, pfd_gym.envs.METAWORLD_ACTION_SCALE);
     # None treats actions as absolute. Delta positions are unnormalised with the policy's processor statistics.
     ace_scale: float | None = 0.01
@@ -50,6 +54,12 @@ class MonitorConfig:
         return [n.strip() for n in self.type.split(",") if n.strip()]
 
 
+#: option names that are not field names: `async` is a Python keyword
+_ALIASES = {"async": "asynchronous"}
+#: options that mean true when given without a value
+_FLAGS = ("terminate_on_alarm", "asynchronous")
+
+
 def split_monitor_args(argv: list[str]) -> tuple[list[str] | None, list[str]]:
     """(the --monitor arguments as draccus arguments, or None; the rest of argv)."""
     mine: list[str] = []
@@ -62,11 +72,12 @@ def split_monitor_args(argv: list[str]) -> tuple[list[str] | None, list[str]]:
             found = True
             key, eq, value = arg.partition("=")
             field = key[len("--monitor") :].lstrip(".") or "type"
+            field = _ALIASES.get(field, field)
             if not eq:
                 nxt = argv[i + 1] if i + 1 < len(argv) else None
                 if nxt is not None and not nxt.startswith("--"):
                     value, i = nxt, i + 1
-                elif field == "terminate_on_alarm":
+                elif field in _FLAGS:
                     value = "true"
                 else:
                     value = ""
@@ -92,6 +103,15 @@ def parse_monitor_args(args: list[str]) -> MonitorConfig:
                                   ("terminate_on_alarm", cfg.terminate_on_alarm)) if v]
     if single_only and len(cfg.names) > 1:
         sys.stderr.write(f"lerobot-eval: error: --monitor.{single_only[0]} works with one monitor, got {cfg.type}\n")
+        sys.exit(2)
+    if cfg.asynchronous and (len(cfg.names) > 1 or cfg.record_reference):
+        sys.stderr.write(
+            "lerobot-eval: error: --monitor.async scores one monitor while the episodes run; with several "
+            "monitors or --monitor.record_reference the scores are computed after the episodes anyway\n"
+        )
+        sys.exit(2)
+    if cfg.asynchronous and cfg.names[0] not in ("pfd", "sampling", "ace"):
+        sys.stderr.write(f"lerobot-eval: error: --monitor.async needs pfd, sampling or ace, got {cfg.type}\n")
         sys.exit(2)
     if cfg.terminate_on_alarm and not cfg.calibration:
         sys.stderr.write("lerobot-eval: error: --monitor.terminate_on_alarm needs --monitor.calibration=<file>\n")

@@ -117,11 +117,13 @@ class MonitorSession:
             threshold=self.threshold if self.threshold is not None else math.inf,
             terminate_on_alarm=self.cfg.terminate_on_alarm,
             window=self.cfg.window,
+            asynchronous=self.cfg.asynchronous and self.online,
         )
         try:
             ret = original_rollout(env=wrapped, policy=policy, seeds=seeds, **kwargs)
+            wrapped.flush()  # the scores still computing belong to episodes lerobot's step limit cut off
         finally:
-            wrapped._finalizer()  # give the policy back; lerobot closes the env itself
+            wrapped._finalizer()  # give the policy back and stop the worker; lerobot closes the env itself
         done = ret["done"].to(int)
         first_done = torch.argmax(done, dim=1)
         steps = torch.arange(done.shape[1])[None]

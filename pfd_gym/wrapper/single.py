@@ -12,7 +12,7 @@ from torch import nn
 from ..metrics import first_alarm
 from ..monitors import Monitor
 from ..scoring import RunningWindow
-from .tap import PolicyTap, build_monitor, resolve_threshold
+from .tap import PolicyTap, build_runner, resolve_threshold
 
 
 def is_vector_env(env) -> bool:
@@ -36,6 +36,9 @@ class PFDMonitorWrapper(gym.Wrapper):
     - ``pfd_threshold``: the threshold (``inf`` without one)
     - ``pfd_inference``: t, the 1-based index of the latest inference (0 before the first)
     - ``pfd_terminated``: whether this step ended the episode because of the alarm
+    - ``pfd_score_delay``: the alarm's delay, in env steps: how many steps after the
+      step its chunk started on the latest score arrived (always 0 in the synchronous mode)
+    - ``pfd_pending``: inferences made whose scores have not arrived yet (0 in the synchronous mode)
     - ``pfd_episode`` (only on the last step of an episode): ``score_trace`` (U_t per
       inference), ``raw_score_trace``, ``max_score`` (U_max), ``first_alarm`` (1-based or None)
 
@@ -47,6 +50,12 @@ class PFDMonitorWrapper(gym.Wrapper):
         threshold: a float, a :class:`~pfd_gym.CalibrationRecord` or a path to one.
         terminate_on_alarm: end the episode (``terminated=True``) on the first alarm.
         window: T_w, the number of inferences U_t averages over.
+        asynchronous: score off the critical path (`pfd_gym.monitors.AsyncMonitor`):
+            ``select_action`` returns as soon as the executed chunk is computed
+            and the other variants run in a worker thread while the chunk
+            executes; scores then arrive ``pfd_score_delay`` steps late, and all
+            of an episode's scores are in by its last step (which waits for them).
+            The scores and the executed actions are the synchronous mode's.
 
     Example (``policy`` and its ``preprocessor``: a lerobot SmolVLA and its
     pre-processor, e.g. ``pfd_gym.policies.load_reference_policy("smolvla_mw4")``):
@@ -74,6 +83,7 @@ class PFDMonitorWrapper(gym.Wrapper):
         threshold=None,
         terminate_on_alarm: bool = False,
         window: int = 5,
+        asynchronous: bool = False,
     ):
         if is_vector_env(env):
             raise TypeError(
@@ -82,20 +92,29 @@ class PFDMonitorWrapper(gym.Wrapper):
             )
         super().__init__(env)
         self.policy = policy
-        self.monitor = build_monitor(policy, monitor)
+        self.monitor, runner = build_runner(policy, monitor, asynchronous)
         self.prefix = f"{self.monitor.name}_"
         self.window = RunningWindow(window)
         self.threshold = resolve_threshold(threshold, self.monitor, window)
         self.terminate_on_alarm = bool(terminate_on_alarm)
-        self._tap = PolicyTap(policy, self.monitor)
+        # env steps of the episode so far, in a cell the tap reads: a reference to self would keep
+        # the wrapper alive through the policy (which holds the tap) and defeat the finalizer
+        self._clock = clock = [0]
+        self._tap = PolicyTap(policy, self.monitor, runner, stamp=lambda: clock[0])
         self._tap.attach()
-        self._finalizer = weakref.finalize(self, self._tap.detach)
+        self._finalizer = weakref.finalize(self, self._tap.release)
         self._new_episode()
+
+    @property
+    def asynchronous(self) -> bool:
+        return self._tap.runner is not None
 
     def _new_episode(self) -> None:
         self.window.reset()
         self._tap.take()  # inferences on the previous episode's last observation
         self._first_alarm: int | None = None
+        self._clock[0] = 0
+        self._delay = 0
 
     def _keys(self, terminated_by_alarm: bool = False) -> dict[str, Any]:
         p = self.prefix
@@ -107,6 +126,8 @@ class PFDMonitorWrapper(gym.Wrapper):
             f"{p}threshold": self.threshold,
             f"{p}inference": len(self.window.trace),
             f"{p}terminated": terminated_by_alarm,
+            f"{p}score_delay": self._delay,
+            f"{p}pending": self._tap.outstanding,
         }
 
     def episode_summary(self) -> dict[str, Any]:
@@ -121,13 +142,17 @@ class PFDMonitorWrapper(gym.Wrapper):
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self.monitor.reset(seed=seed)
+        self._tap.reset_monitor(seed=seed)
         self._new_episode()
         return obs, {**info, **self._keys()}
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        for u in self._tap.take():
+        self._clock[0] += 1
+        steps = self._clock[0]
+        # the episode's summary needs all its scores: at its end, wait for those still computing
+        for u, started in self._tap.take_stamped(wait=terminated or truncated):
+            self._delay = steps - 1 - started
             if u.shape != (1,):
                 raise ValueError(
                     f"the policy ran on a batch of {u.shape[0]} observations, but a single env has one; "

@@ -4,13 +4,31 @@ from __future__ import annotations
 
 import math
 import warnings
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
 import numpy as np
 from torch import nn
 
 from ..calibration import CalibrationRecord, settings_for
-from ..monitors import Monitor, make_monitor
+from ..monitors import AsyncMonitor, Monitor, PendingScore, make_monitor
+
+
+@dataclass
+class Inference:
+    """One chunk the tap computed: its raw score (an array, or a `PendingScore` in the asynchronous mode)
+    and what the wrapper stamped it with when it was made (e.g. the env step)."""
+
+    score: Any
+    stamp: Any = None
+
+    def ready(self) -> bool:
+        return not isinstance(self.score, PendingScore) or self.score.done()
+
+    def value(self) -> np.ndarray:
+        u = self.score.result() if isinstance(self.score, PendingScore) else self.score
+        return u.detach().float().cpu().numpy()
 
 
 class PolicyTap:
@@ -21,13 +39,25 @@ class PolicyTap:
     tap replaces that method on the instance by one that asks the monitor,
     returns the monitor's executed chunk (the base policy's, unchanged) and
     keeps the raw score.  The user's own loop is left as it is.
+
+    With a ``runner`` (`AsyncMonitor`) the chunk comes back before its score,
+    which the worker computes meanwhile; ``stamp()``, when given, is called at
+    each inference and its value kept beside the score.
     """
 
-    def __init__(self, policy: nn.Module, monitor: Monitor):
+    def __init__(
+        self,
+        policy: nn.Module,
+        monitor: Monitor,
+        runner: AsyncMonitor | None = None,
+        stamp: Callable[[], Any] | None = None,
+    ):
         self.policy = policy
         self.monitor = monitor
+        self.runner = runner
+        self.stamp = stamp
         self.method = monitor.adapter.chunk_method
-        self.pending: list[np.ndarray] = []
+        self.pending: list[Inference] = []
         self._saved = None
         self._had_own = False
         self.attached = False
@@ -50,8 +80,13 @@ class PolicyTap:
                     f"monitoring does not support {sorted(unsupported)} (e.g. real-time chunking); "
                     f"call the policy without them"
                 )
-            chunk, u = self.monitor.predict_prepared(batch, noise)
-            self.pending.append(u.detach().float().cpu().numpy())
+            stamp = self.stamp() if self.stamp is not None else None
+            if self.runner is not None:
+                chunk, pending = self.runner.predict_prepared(batch, noise)
+                self.pending.append(Inference(pending, stamp))
+            else:
+                chunk, u = self.monitor.predict_prepared(batch, noise)
+                self.pending.append(Inference(u.detach(), stamp))
             return chunk
 
         setattr(self.policy, self.method, monitored_chunk)
@@ -71,9 +106,41 @@ class PolicyTap:
         self.pending.clear()
 
     def take(self) -> list[np.ndarray]:
-        """Raw scores of the inferences since the last call, oldest first."""
-        out, self.pending = self.pending, []
-        return out
+        """Raw scores of the inferences since the last call, oldest first (waiting for those not ready)."""
+        return [u for u, _ in self.take_stamped(wait=True)]
+
+    def take_stamped(self, wait: bool = False) -> list[tuple[np.ndarray, Any]]:
+        """(raw score, stamp) of the inferences since the last call whose scores are ready, oldest first.
+
+        Scores come in order: one not ready holds back the later ones.
+        ``wait=True`` waits for all.  A worker's error is raised here.
+        """
+        n = len(self.pending) if wait else next((i for i, p in enumerate(self.pending) if not p.ready()), len(self.pending))
+        taken, self.pending = self.pending[:n], self.pending[n:]
+        return [(p.value(), p.stamp) for p in taken]
+
+    @property
+    def outstanding(self) -> int:
+        """Inferences whose scores have not been taken yet."""
+        return len(self.pending)
+
+    def reset_monitor(self, **kwargs) -> None:
+        """``monitor.reset(...)``, after the worker's outstanding scores in the asynchronous mode."""
+        (self.runner or self.monitor).reset(**kwargs)
+
+    def release(self) -> None:
+        """Give the policy back and stop the worker, if any."""
+        self.detach()
+        if self.runner is not None:
+            self.runner.close()
+
+
+def build_runner(policy: nn.Module, monitor, asynchronous: bool) -> tuple[Monitor, AsyncMonitor | None]:
+    """(the wrapper's monitor, its `AsyncMonitor` or None): ``asynchronous=True`` or an AsyncMonitor given."""
+    if isinstance(monitor, AsyncMonitor):
+        return build_monitor(policy, monitor.monitor), monitor
+    monitor = build_monitor(policy, monitor)
+    return monitor, (AsyncMonitor(monitor) if asynchronous else None)
 
 
 def build_monitor(policy: nn.Module, monitor: Monitor | str | None) -> Monitor:

@@ -14,7 +14,7 @@ from torch import nn
 from ..metrics import first_alarm
 from ..monitors import Monitor
 from ..scoring import RunningWindow
-from .tap import PolicyTap, build_monitor, resolve_threshold
+from .tap import PolicyTap, build_runner, resolve_threshold
 
 
 class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
@@ -35,6 +35,10 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
     ``terminate_on_alarm`` needs ``SAME_STEP`` or ``DISABLED``: under
     ``NEXT_STEP`` the vector env itself decides which sub-env to reset, so an
     episode ended by the wrapper would not be reset.
+
+    ``asynchronous=True`` scores off the critical path, as for the single-env
+    wrapper; ``pfd_score_delay`` and ``pfd_pending`` are then per sub-env, and a
+    step on which any sub-env's episode ends waits for the outstanding scores.
 
     Example (``policy`` and ``preprocessor`` as for :class:`PFDMonitorWrapper`):
         >>> import gymnasium as gym
@@ -60,6 +64,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         threshold=None,
         terminate_on_alarm: bool = False,
         window: int = 5,
+        asynchronous: bool = False,
     ):
         if isinstance(env, gym.vector.VectorEnv):
             super().__init__(env)
@@ -72,7 +77,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         else:
             raise TypeError(f"expected a Gymnasium vector env, got {type(env).__name__}")
         self.policy = policy
-        self.monitor = build_monitor(policy, monitor)
+        self.monitor, runner = build_runner(policy, monitor, asynchronous)
         self.prefix = f"{self.monitor.name}_"
         self.window_length = window
         self.threshold = resolve_threshold(threshold, self.monitor, window)
@@ -89,9 +94,21 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         self.windows = [RunningWindow(window) for _ in range(n)]
         self._first_alarm: list[int | None] = [None] * n
         self._prev_done = np.zeros(n, dtype=bool)
-        self._tap = PolicyTap(policy, self.monitor)
+        self._delays = np.zeros(n, dtype=int)
+        # what each inference is stamped with: (steps so far, episode number per sub-env, sub-envs whose
+        # observation was an episode's last); in a cell, since a reference to self would keep the
+        # wrapper alive through the policy, which holds the tap
+        self._state = state = {"steps": 0, "episodes": np.zeros(n, dtype=int), "prev_done": self._prev_done}
+        self._tap = PolicyTap(
+            policy, self.monitor, runner,
+            stamp=lambda: (state["steps"], state["episodes"].copy(), state["prev_done"].copy()),
+        )
         self._tap.attach()
-        self._finalizer = weakref.finalize(self, self._tap.detach)
+        self._finalizer = weakref.finalize(self, self._tap.release)
+
+    @property
+    def asynchronous(self) -> bool:
+        return self._tap.runner is not None
 
     # ---- per-sub-env episode bookkeeping
     def _start(self, indices) -> None:
@@ -99,6 +116,8 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
             self.windows[i].reset()
             self._first_alarm[i] = None
             self._prev_done[i] = False
+            self._delays[i] = 0
+            self._state["episodes"][i] += 1
 
     def _summary(self, i: int) -> dict[str, Any]:
         trace = list(self.windows[i].trace)
@@ -122,6 +141,8 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
             f"{p}threshold": np.full(n, self.threshold),
             f"{p}inference": np.array([len(w.trace) for w in self.windows]),
             f"{p}terminated": np.zeros(n, dtype=bool),
+            f"{p}score_delay": self._delays.copy(),
+            f"{p}pending": np.full(n, self._tap.outstanding),
         }
         return values
 
@@ -133,16 +154,34 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
             out[f"_{key}"] = np.ones(len(value), dtype=bool) if mask is None else mask.copy()
         return out
 
+    def _push(self, wait: bool) -> None:
+        """Add the scores that are ready (all, with ``wait``) to the windows of the episodes they belong to."""
+        n, steps = self.num_envs, self._state["steps"]
+        next_step = self.autoreset_mode == AutoresetMode.NEXT_STEP
+        for u, (started, episodes, stale) in self._tap.take_stamped(wait=wait):
+            if u.shape != (n,):
+                raise ValueError(f"the policy ran on a batch of {u.shape[0]} observations for {n} sub-envs")
+            # an inference on an episode's last observation (NEXT_STEP) or on an episode already over is dropped
+            current = (episodes == self._state["episodes"]) & ~(stale if next_step else np.zeros(n, bool))
+            for i in np.flatnonzero(current):
+                self.windows[i].push(float(u[i]))
+                self._delays[i] = steps - 1 - started
+
+    def flush(self) -> None:
+        """Wait for the scores still computing (asynchronous mode) and add them, e.g. before reading the windows
+        of episodes a caller's step limit cut off."""
+        self._push(wait=True)
+
     # ---- Gymnasium API
     def reset(self, *, seed=None, options: dict[str, Any] | None = None):
         mask = None if options is None else options.get("reset_mask")
         obs, info = self.env.reset(seed=seed, options=options)
         indices = range(self.num_envs) if mask is None else np.flatnonzero(mask)
         if mask is None:
-            self.monitor.reset(seed=seed, num_entries=self.num_envs)
+            self._tap.reset_monitor(seed=seed, num_entries=self.num_envs)
         else:
             seeds = seed if seed is None or isinstance(seed, int) else [seed[i] for i in indices]
-            self.monitor.reset(seed=seeds, entries=list(indices))
+            self._tap.reset_monitor(seed=seeds, entries=list(indices))
         self._tap.take()
         self._start(indices)
         return obs, self._with_masks(info, self._keys())
@@ -151,14 +190,13 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         obs, rewards, terminations, truncations, info = self.env.step(actions)
         terminations = np.array(terminations, dtype=bool)
         n, p = self.num_envs, self.prefix
+        self._state["steps"] += 1
         resetting = self._prev_done.copy() if self.autoreset_mode == AutoresetMode.NEXT_STEP else np.zeros(n, bool)
-        for u in self._tap.take():
-            if u.shape != (n,):
-                raise ValueError(f"the policy ran on a batch of {u.shape[0]} observations for {n} sub-envs")
-            for i in np.flatnonzero(~resetting):
-                self.windows[i].push(float(u[i]))
+        ending = terminations | np.asarray(truncations, dtype=bool)
+        # an episode's summary needs all its scores: when one ends, wait for those still computing
+        self._push(wait=bool(ending.any() or resetting.any()))
         if resetting.any():  # this step reset those sub-envs: their new episode starts now
-            self.monitor.reset(entries=list(np.flatnonzero(resetting)))
+            self._tap.reset_monitor(entries=list(np.flatnonzero(resetting)))
             self._start(np.flatnonzero(resetting))
         values = self._keys()
         for i in np.flatnonzero(values[f"{p}alarm"] & ~resetting):
@@ -182,10 +220,10 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         if self.autoreset_mode == AutoresetMode.SAME_STEP:
             ended = np.flatnonzero(done)
             if len(ended):
-                self.monitor.reset(entries=list(ended))
+                self._tap.reset_monitor(entries=list(ended))
                 self._start(ended)
         else:
-            self._prev_done = done
+            self._prev_done[:] = done
         return obs, rewards, terminations, truncations, info
 
     def _reset_after_alarm(self, obs, info, mask: np.ndarray):
