@@ -1,11 +1,13 @@
 """Let ``lerobot-eval --policy.path=...`` load pfd-gym's shipped checkpoints from any directory.
 
-A shipped SmolVLA stores its VLM backbone as the repository-relative
-``pfd_gym/assets/tiny_smolvlm`` (no absolute path of the machine that trained
-it).  For such a checkpoint only, the plugin points the policy config and the
-tokenizer step at the installed package's copy; ``--policy.path=<name>`` also
-accepts a shipped checkpoint's name (e.g. ``smolvla_mw4``).  Any other policy
-path is left alone.
+A SmolVLA trained by pfd-gym stores its VLM backbone as a repository-relative
+``pfd_gym/assets/<dir>`` (``tiny_smolvlm`` for ``smolvla_mw4``,
+``smolvlm_256x8`` for the broad ``smolvla_mw10``; no absolute path of the
+machine that trained it).  For such a checkpoint only, the plugin points the
+policy config and the tokenizer step at the installed package's copy of that
+backbone (`pfd_gym.policies.tiny_vlm.resolve_vlm_dir`); ``--policy.path=<name>``
+also accepts a shipped checkpoint's name (e.g. ``smolvla_mw4``).  Any other
+policy path is left alone.
 """
 
 from __future__ import annotations
@@ -27,8 +29,8 @@ def fix_checkpoint_args(argv: list[str]) -> bool:
     found = _policy_path_arg(argv)
     if found is None:
         return False
-    from pfd_gym.policies import TINY_VLM_DIR
-    from pfd_gym.policies.checkpoints import VLM_PLACEHOLDER, list_reference_policies, reference_policy_dir
+    from pfd_gym.policies.checkpoints import list_reference_policies, reference_policy_dir
+    from pfd_gym.policies.tiny_vlm import ASSETS_PREFIX, resolve_vlm_dir
 
     index, value = found
     path = Path(value)
@@ -38,11 +40,13 @@ def fix_checkpoint_args(argv: list[str]) -> bool:
     config = path / "config.json"
     if not config.is_file():
         return False
-    if json.loads(config.read_text()).get("vlm_model_name") != VLM_PLACEHOLDER:
+    stored = str(json.loads(config.read_text()).get("vlm_model_name") or "")
+    if not stored.startswith(ASSETS_PREFIX):
         return False
+    vlm_dir = resolve_vlm_dir(stored)  # FileNotFoundError names the shipped backbones
     if not any(a.startswith("--policy.vlm_model_name") for a in argv):
-        argv.append(f"--policy.vlm_model_name={TINY_VLM_DIR}")
-    _point_tokenizer_at(str(TINY_VLM_DIR))
+        argv.append(f"--policy.vlm_model_name={vlm_dir}")
+    _point_tokenizer_at(str(vlm_dir))
     return True
 
 
