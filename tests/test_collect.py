@@ -159,3 +159,11 @@ def test_bad_options_are_refused_before_anything_is_written(loaded, tmp_path):
     with pytest.raises(ValueError, match="other weights"):
         run(tmp_path / "b", loaded, threshold=path, terminate_on_alarm=True)
     assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+def test_collect_seeds_are_their_own_range():
+    from pfd_gym import seeds
+
+    assert seeds.COLLECT_SEED_BASE == 4_000_000
+    assert collect_seed(9, seeds.SEEDS_PER_TASK - 1) < 5_000_000
+    assert collect_seed(0, 0) > seeds.BENCH_EVAL_SEED_BASE + 10 * seeds.SEEDS_PER_TASK
