@@ -6,6 +6,7 @@ nothing.
 """
 
 import json
+import os
 import math
 import shutil
 
@@ -471,3 +472,46 @@ def test_fixed_length_runs_every_episode_to_the_limit_and_reports_what_follows_s
     after = results["policies"][KEY]["after_success"]
     assert set(after) == {"none", "pos"} and all(a["successes"] == 0 for a in after.values())
     assert all(a["u_failures"] > 0 for a in after.values())  # every rollout's U_t counted with the failures
+
+
+def test_worker_processes_exit_when_the_benchmark_process_is_killed(tmp_path):
+    """A killed pfd-bench (SIGKILL: no clean-up runs) leaves no worker computing on."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import multiprocessing, os, time\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "from pfd_gym.bench.executor import _init_pool_worker\n"
+        "if __name__ == '__main__':\n"
+        "    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context('spawn'),\n"
+        "                               initializer=_init_pool_worker, initargs=(os.getpid(), 0.2))\n"
+        "    futures = [pool.submit(time.sleep, 120) for _ in range(2)]\n"
+        "    time.sleep(1)\n"
+        "    while len(pool._processes) < 2: time.sleep(0.1)\n"
+        "    print(' '.join(str(p) for p in pool._processes), flush=True)\n"
+        "    time.sleep(120)\n"
+    )
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    pids = [int(p) for p in parent.stdout.readline().split()]
+    assert len(pids) == 2
+    for pid in pids:
+        os.kill(pid, 0)  # alive while the parent is
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    deadline = time.monotonic() + 30
+    alive = set(pids)
+    while alive and time.monotonic() < deadline:
+        for pid in list(alive):
+            try:
+                os.kill(pid, 0)
+                with open(f"/proc/{pid}/stat") as f:
+                    if f.read().split(")")[-1].split()[0] == "Z":  # exited, not yet reaped
+                        alive.discard(pid)
+            except (ProcessLookupError, FileNotFoundError):
+                alive.discard(pid)
+        time.sleep(0.2)
+    assert not alive, f"workers {sorted(alive)} still running after their parent was killed"

@@ -44,6 +44,25 @@ def in_part(rel: str, part: tuple[int, int] | None) -> bool:
     return int(hashlib.sha1(rel.encode()).hexdigest(), 16) % n == i
 
 
+def _init_pool_worker(parent: int, poll_seconds: float = 2.0) -> None:
+    """A worker process's set-up, and a watchdog: it exits once its parent is gone.
+
+    A pool's workers outlive a parent that is killed (SIGTERM, SIGKILL, the
+    end of a working session) and would go on computing jobs nobody collects.
+    """
+    import threading
+    import time
+
+    init_worker()
+
+    def watch():
+        while os.getppid() == parent:
+            time.sleep(poll_seconds)
+        os._exit(1)
+
+    threading.Thread(target=watch, name="pfd-bench-parent-watch", daemon=True).start()
+
+
 #: where jobs run: this process or spawned worker processes ("processes"), or Ray tasks ("ray")
 BACKENDS = ("processes", "ray")
 
@@ -124,7 +143,7 @@ class Executor:
                 if self._pool is None:
                     self._pool = ProcessPoolExecutor(
                         max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
-                        initializer=init_worker,
+                        initializer=_init_pool_worker, initargs=(os.getpid(),),
                     )
                 futures = {self._pool.submit(run_job, job.spec(self.root)): job for job in todo}
                 try:
