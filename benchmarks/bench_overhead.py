@@ -15,8 +15,23 @@ from a config written here, nothing downloaded).
     python benchmarks/bench_overhead.py            # both models
     python benchmarks/bench_overhead.py --only tiny
     python benchmarks/bench_overhead.py --memory-only   # the memory columns, no timing
+    python benchmarks/bench_overhead.py --critical-path --only full --ks 5   # sync against async
 
 Ratios are measured in one run, interleaved, median of ``--repeats`` calls.
+
+``--critical-path`` times the control loop instead of one call: episodes of
+``--inferences`` inferences, each followed by the chunk's execution on the
+robot, modelled as ``--period`` seconds of idle CPU (default: the policy's
+``n_action_steps / --fps``; a sleep, since a robot's motors use no CPU of
+ours, unlike a simulator's steps).  Per K it interleaves episodes of the
+unmonitored policy, the synchronous PFD and `AsyncMonitor(PFD)`, and reports
+the critical-path latency (observation to executed chunk, median over the
+inferences after the first of each episode, the ones that can meet a worker
+still busy), the total compute per inference (CPU seconds of the process,
+every thread, per inference), and the alarm delay (seconds from the executed
+chunk to its score, and the share of scores ready before the next inference
+starts).  Whether the worker finishes within the period decides the async
+numbers: say which period a table was measured with.
 """
 
 from __future__ import annotations
@@ -29,6 +44,7 @@ import time
 import torch
 
 from pfd_gym import PFD
+from pfd_gym.monitors import AsyncMonitor
 from pfd_gym.memory import allocated_bytes
 from pfd_gym.policies import make_policy_from_config, tiny_smolvla_config
 from pfd_gym.policies.tiny_vlm import write_tiny_vlm
@@ -50,7 +66,7 @@ FULL_VLM = dict(
 )
 
 
-def build(kind: str, tmp: str):
+def build(kind: str, tmp: str, device: str = "cpu"):
     if kind == "tiny":
         config = tiny_smolvla_config()
         image = 64
@@ -72,6 +88,10 @@ def build(kind: str, tmp: str):
         "observation.language.attention_mask": torch.ones_like(tokens, dtype=torch.bool),
     }
     noise = torch.randn(1, config.chunk_size, config.max_action_dim, generator=g)
+    if device != "cpu":
+        policy = policy.to(device)
+        batch = {k: v.to(device) for k, v in batch.items()}
+        noise = noise.to(device)
     return policy, batch, noise
 
 
@@ -140,16 +160,127 @@ def bench(kind: str, repeats: int, tmp: str) -> list[str]:
     return rows
 
 
+def control_loop(call, inferences: int, period: float) -> dict:
+    """One episode: ``inferences`` times (observation -> chunk, then ``period`` s of executing it)."""
+    latency, pending = [], []
+    cpu0 = time.process_time()
+    for _ in range(inferences):
+        t0 = time.perf_counter()
+        out = call()  # returns once the executed chunk is on the host (what a robot needs)
+        latency.append(time.perf_counter() - t0)
+        if out is not None:
+            pending.append(out)
+        time.sleep(period)
+    for p in pending:  # the last scores, if the worker is still busy
+        p.result()
+    cpu = (time.process_time() - cpu0) / inferences
+    return {"latency": latency, "cpu": cpu, "pending": pending}
+
+
+def critical_path(kind: str, ks: list[int], repeats: int, inferences: int, period: float | None, fps: float,
+                  tmp: str, variants: list[str], device: str = "cpu") -> list[str]:
+    policy, batch, noise = build(kind, tmp, device)
+    if period is None:
+        period = policy.config.n_action_steps / fps
+    print(f"# {kind}: period {period:.3f} s (n_action_steps {policy.config.n_action_steps}"
+          f"{f' at {fps:g} Hz' if period == policy.config.n_action_steps / fps else ''}), "
+          f"{inferences} inferences per episode, {repeats} episodes per mode", flush=True)
+    rows = []
+    for k in ks:
+        sync = PFD(policy, sigma=0.1, num_variants=k)
+        asyncs = {
+            "async": dict(),  # the defaults: max_pending=1, the worker pauses while the caller computes a chunk
+            "async-nice19": dict(yield_to_caller=False, niceness=19),  # no pausing, lowest OS priority instead
+            "async-free": dict(yield_to_caller=False),  # no pausing, same priority: the threads share the cores
+            "async-wait": dict(max_pending=0),  # every score before the next chunk
+        }
+        runners = {name: AsyncMonitor(PFD(policy, sigma=0.1, num_variants=k), **asyncs[name]) for name in variants}
+        def unmonitored():
+            policy.predict_action_chunk(dict(batch), noise=noise).cpu()
+
+        def synchronous():
+            chunk, u = sync.predict(dict(batch), noise=noise)
+            chunk.cpu()
+
+        def asynchronous(runner):
+            chunk, pending = runner.predict(dict(batch), noise=noise)
+            chunk.cpu()
+            return pending
+
+        calls = {
+            "unmonitored": unmonitored,
+            "sync": synchronous,
+            **{name: (lambda r=r: asynchronous(r)) for name, r in runners.items()},
+        }
+        for call in calls.values():  # warm-up (first-call allocations, the worker thread)
+            out = call()
+            if out is not None:
+                out.result()
+        stats = {name: {"latency": [], "cpu": [], "delay": [], "in_time": []} for name in calls}
+        for _ in range(repeats):  # interleaved, so that the machine's other load hits every mode alike
+            for name, call in calls.items():
+                ep = control_loop(call, inferences, period)
+                stats[name]["latency"] += ep["latency"][1:]
+                stats[name]["cpu"].append(ep["cpu"])
+                ps = ep["pending"]
+                for i, p in enumerate(ps):
+                    stats[name]["delay"].append(p.finished - p.submitted)
+                    if i + 1 < len(ps):  # ready before the next inference asked for its chunk
+                        next_start = ps[i + 1].submitted - ep["latency"][i + 1]
+                        stats[name]["in_time"].append(p.finished <= next_start)
+        for r in runners.values():
+            r.close()
+        base = statistics.median(stats["unmonitored"]["latency"])
+        base_cpu = statistics.median(stats["unmonitored"]["cpu"])
+        for name in calls:
+            st = stats[name]
+            lat = statistics.median(st["latency"])
+            cpu = statistics.median(st["cpu"])
+            delay = f"{statistics.median(st['delay']):.2f}" if st["delay"] else "0 (in the call)"
+            in_time = f"{100 * sum(st['in_time']) / len(st['in_time']):.0f}%" if st["in_time"] else "-"
+            rows.append(
+                f"| {kind} | {k} | {period:.2f} | {name} | {lat * 1e3:.0f} | {lat / base:.2f}x "
+                f"| {max(st['latency']) / base:.2f}x | {cpu:.2f} | {cpu / base_cpu:.2f}x | {delay} | {in_time} |"
+            )
+            print(rows[-1], flush=True)
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", choices=["tiny", "full"], default=None)
     parser.add_argument("--repeats", type=int, default=None, help="timed calls per setting (default 20 tiny, 3 full)")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--memory-only", action="store_true", help="only the allocator-measured memory, no timing")
+    parser.add_argument("--critical-path", action="store_true",
+                        help="sync against async PFD in a modelled control loop (see the module docstring)")
+    parser.add_argument("--ks", default="2-8", help="K values for --critical-path: '2-8' or '5' or '2,5,8'")
+    parser.add_argument("--period", type=float, default=None,
+                        help="seconds the robot executes a chunk (default: n_action_steps / --fps)")
+    parser.add_argument("--fps", type=float, default=30.0, help="control rate for the default period (30: SO-100)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda (--critical-path only)")
+    parser.add_argument("--inferences", type=int, default=4, help="inferences per modelled episode")
+    parser.add_argument("--variants", default="async",
+                        help="async settings to time, comma-separated: async (the defaults: max_pending=1, the "
+                             "worker pauses while the caller computes), async-nice19 (no pausing, worker at nice 19), "
+                             "async-free (no pausing, same priority), async-wait (max_pending=0)")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     kinds = ["tiny", "full"] if args.only is None else [args.only]
+    if args.critical_path:
+        ks = _ks(args.ks)
+        where = torch.cuda.get_device_name() if args.device.startswith("cuda") else "CPU"
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, {where}")
+        print("| model | K | period s | mode | latency ms | latency / unmonitored | worst / unmonitored "
+              "| CPU s per inference | CPU / unmonitored | alarm delay s | scores ready in time |\n"
+              "|---|---|---|---|---|---|---|---|---|---|---|", flush=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            for kind in kinds:
+                repeats = args.repeats or (5 if kind == "tiny" else 2)
+                critical_path(kind, ks, repeats, args.inferences, args.period, args.fps, tmp,
+                              [v.strip() for v in args.variants.split(",") if v.strip()], args.device)
+        return
     if args.memory_only:
         print("| model | K | params MiB | held MiB (allocator) | factors MiB | held / params |\n|---|---|---|---|---|---|")
         with tempfile.TemporaryDirectory() as tmp:
@@ -167,6 +298,13 @@ def main() -> None:
         for kind in kinds:
             repeats = args.repeats or (20 if kind == "tiny" else 3)
             bench(kind, repeats, tmp)
+
+
+def _ks(text: str) -> list[int]:
+    if "-" in text:
+        lo, hi = text.split("-")
+        return list(range(int(lo), int(hi) + 1))
+    return [int(k) for k in text.split(",")]
 
 
 if __name__ == "__main__":

@@ -14,8 +14,11 @@ What two threads share, and why it is safe:
   inference t, even while both run;
 - the factors and noise generators: written by ``reset``, which first waits
   for every outstanding score (they belong to the ending episode);
-- the CPU: the worker runs at a low priority (``niceness``, Linux) so that,
-  when both threads compute, the caller's pass gets the cores first.
+- the CPU: while the caller computes a chunk, the worker pauses at the next
+  layer boundary (``yield_to_caller``: thread-gated forward pre-hooks on every
+  layer of the policy's module lists), so the caller's pass has the cores to
+  itself and the critical path stays the unmonitored one; optionally the
+  worker also runs at a lower OS priority (``niceness``, Linux).
 """
 
 from __future__ import annotations
@@ -30,7 +33,34 @@ import weakref
 
 import torch
 
+from ..perturb.threads import in_thread
 from .base import Monitor
+
+
+def layer_modules(policy: torch.nn.Module) -> list[torch.nn.Module]:
+    """Every entry of every ``nn.ModuleList`` of the policy: the layers, where the worker may pause."""
+    return [m for ml in policy.modules() if isinstance(ml, torch.nn.ModuleList) for m in ml]
+
+
+class _YieldPoints:
+    """Forward pre-hooks, acting in the worker thread only, that wait while the caller computes a chunk."""
+
+    def __init__(self, modules: list[torch.nn.Module], caller_idle: threading.Event):
+        self.modules, self.caller_idle = modules, caller_idle
+
+    def __enter__(self):
+        idle = self.caller_idle
+
+        def pause(module, args, output=None):
+            idle.wait()
+
+        gated = in_thread(pause)
+        self.handles = [m.register_forward_pre_hook(lambda mod, args: gated(mod, args, None)) for m in self.modules]
+        return self
+
+    def __exit__(self, *exc):
+        for h in self.handles:
+            h.remove()
 
 
 class WorkerError(RuntimeError):
@@ -75,7 +105,7 @@ class PendingScore:
 _STOP = object()
 
 
-def _worker(jobs: queue.Queue, niceness: int | None, stream) -> None:
+def _worker(jobs: queue.Queue, niceness: int | None, stream, yield_points: "_YieldPoints | None") -> None:
     """Run score jobs in order until told to stop.  Holds no reference to the AsyncMonitor (so it can be freed)."""
     if niceness and sys.platform.startswith("linux"):
         try:  # this thread only; the torch (OpenMP) threads it starts inherit it
@@ -90,7 +120,11 @@ def _worker(jobs: queue.Queue, niceness: int | None, stream) -> None:
         pending.started = time.perf_counter()
         try:
             if stream is None:
-                value = score()
+                if yield_points is None:
+                    value = score()
+                else:
+                    with yield_points:
+                        value = score()
             else:
                 stream.wait_event(event)  # the chunk's pass (and the prefix it cached) is done on the caller's stream
                 with torch.cuda.stream(stream):
@@ -121,8 +155,12 @@ class AsyncMonitor:
             caller computes chunk t+1 (both run; the worker at low priority);
             0 waits for every score before the next chunk (the worker never
             competes with the caller, but an unfinished score delays the chunk).
-        niceness: the worker thread's nice value on Linux (19: lowest
-            priority; ``None`` or 0: the caller's).
+        yield_to_caller: on the CPU, the worker pauses at the next layer
+            while the caller computes a chunk, so the two never share the
+            cores (on a GPU the side stream overlaps instead).
+        niceness: the worker thread's nice value on Linux (``None``: the
+            caller's).  19 is the lowest priority on the whole machine: on a
+            loaded machine the worker then waits for every other process.
 
     Errors in the worker surface in the caller, as `WorkerError`: from
     ``pending.result()`` and from the next ``predict``, ``reset`` or
@@ -144,7 +182,9 @@ class AsyncMonitor:
         True
     """
 
-    def __init__(self, monitor: Monitor, max_pending: int = 1, niceness: int | None = 19):
+    def __init__(
+        self, monitor: Monitor, max_pending: int = 1, yield_to_caller: bool = True, niceness: int | None = None
+    ):
         if not isinstance(monitor, Monitor):
             raise TypeError(f"AsyncMonitor runs a pfd_gym monitor (PFD, Sampling, ...), got {type(monitor).__name__}")
         if not monitor.defers_score:
@@ -162,7 +202,10 @@ class AsyncMonitor:
             raise ValueError(f"max_pending must be >= 0, got {max_pending}")
         self.monitor = monitor
         self.max_pending = int(max_pending)
+        self.yield_to_caller = bool(yield_to_caller)
         self.niceness = niceness
+        self._caller_idle = threading.Event()
+        self._caller_idle.set()
         self._jobs: queue.Queue = queue.Queue()
         self._outstanding: list[PendingScore] = []
         self._failure: PendingScore | None = None
@@ -203,7 +246,11 @@ class AsyncMonitor:
         """As :meth:`predict`, for a batch the policy has already prepared (the wrapper's entry point)."""
         self._check_usable()
         self._throttle(self.max_pending)
-        chunk, score = self.monitor.predict_split(batch, noise)
+        self._caller_idle.clear()  # the worker pauses at its next layer until the chunk is computed
+        try:
+            chunk, score = self.monitor.predict_split(batch, noise)
+        finally:
+            self._caller_idle.set()
         self._start_worker(chunk.device)
         event = None
         if self._stream is not None:
@@ -256,10 +303,14 @@ class AsyncMonitor:
     def _start_worker(self, device: torch.device) -> None:
         if self._thread is not None:
             return
+        yield_points = None
         if device.type == "cuda":
             self._stream = torch.cuda.Stream(device)
+        elif self.yield_to_caller:
+            yield_points = _YieldPoints(layer_modules(self.monitor.policy), self._caller_idle)
         self._thread = threading.Thread(
-            target=_worker, args=(self._jobs, self.niceness, self._stream), name="pfd-gym-monitor", daemon=True
+            target=_worker, args=(self._jobs, self.niceness, self._stream, yield_points), name="pfd-gym-monitor",
+            daemon=True,
         )
         self._thread.start()
         self._finalizer = weakref.finalize(self, _stop, self._jobs, self._thread)
@@ -284,7 +335,10 @@ class AsyncMonitor:
         self.close()
 
     def __repr__(self) -> str:
-        return f"AsyncMonitor({self.monitor!r}, max_pending={self.max_pending}, niceness={self.niceness})"
+        return (
+            f"AsyncMonitor({self.monitor!r}, max_pending={self.max_pending}, "
+            f"yield_to_caller={self.yield_to_caller}, niceness={self.niceness})"
+        )
 
 
 def _stop(jobs: queue.Queue, thread: threading.Thread) -> None:
