@@ -17,6 +17,11 @@ import sys
 from . import env_config  # noqa: F401  (registers --env.type=metaworld_shift)
 from .options import MonitorConfig, parse_monitor_args, split_monitor_args
 
+# lerobot-rollout without hardware: --robot.type=metaworld and --teleop.type=metaworld_expert.
+# lerobot finds a device class next to its config or in this package, hence the re-export.
+from .robot import MetaWorldRobot, MetaWorldRobotConfig  # noqa: F401,E402
+from .teleoperator import MetaWorldExpert, MetaWorldExpertConfig  # noqa: F401,E402
+
 __all__ = ["MonitorConfig", "install"]
 
 
