@@ -251,6 +251,7 @@ def test_lerobot_rollout_dagger_hands_over_to_the_expert_and_marks_the_intervent
     assert ds.num_episodes == 1
     flags = [bool(ds[i]["intervention"]) for i in range(ds.num_frames)]
     first = flags.index(True)
+    print(f"lerobot-rollout dagger: {ds.num_frames} frames, {sum(flags)} interventions from frame {first}")
     assert first >= 6 and not any(flags[:first]) and all(flags[first:]) and sum(flags) >= 8
     # every intervention frame's action is the expert's on the robot's state at that step
     expert = pfd_gym.envs.make_expert("drawer-open-v3")
