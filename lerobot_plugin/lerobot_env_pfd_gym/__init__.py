@@ -46,6 +46,29 @@ def install(argv: list[str] | None = None) -> MonitorConfig | None:
     return cfg
 
 
+def _running_lerobot_rollout() -> bool:
+    main = sys.modules.get("__main__")
+    spec = getattr(main, "__spec__", None)
+    script = sys.argv[0].rsplit("/", 1)[-1] if sys.argv else ""
+    return script in ("lerobot-rollout", "lerobot_rollout.py") or getattr(spec, "name", "") == "lerobot.scripts.lerobot_rollout"
+
+
+def install_rollout(argv: list[str] | None = None):
+    """Take the --monitor options out of ``argv`` (default sys.argv) and hook them into lerobot-rollout."""
+    args = sys.argv if argv is None else argv
+    monitor_args, rest = split_monitor_args(args[1:])
+    if monitor_args is None:
+        return None  # lerobot-rollout exactly as without the plugin (only the robot types are registered)
+    cfg = parse_monitor_args(monitor_args, prog="lerobot-rollout")
+    args[1:] = rest
+    from .rollout_hooks import install_rollout_hooks
+
+    return install_rollout_hooks(cfg)
+
+
+if _running_lerobot_rollout():
+    install_rollout()
+
 if _running_lerobot_eval():
     from .checkpoints import fix_checkpoint_args
 

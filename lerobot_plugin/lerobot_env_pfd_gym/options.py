@@ -28,6 +28,8 @@ class MonitorConfig:
     alpha: float = 0.05
     # A calibration record (JSON) whose threshold this run uses (one monitor).
     calibration: str | None = None
+    # A threshold given directly instead of a calibration record (one monitor).
+    threshold: float | None = None
     # Write a calibration record from this run's successful episodes to this file (one monitor).
     calibrate: str | None = None
     # Directory of a reference set (reference.pt) for ace, pca_kmeans, rnd.
@@ -88,32 +90,39 @@ def split_monitor_args(argv: list[str]) -> tuple[list[str] | None, list[str]]:
     return (mine if found else None), rest
 
 
-def parse_monitor_args(args: list[str]) -> MonitorConfig:
+def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorConfig:
     cfg = draccus.parse(config_class=MonitorConfig, args=args)
     from pfd_gym.monitors import MONITORS
 
     unknown = [n for n in cfg.names if n not in MONITORS]
     if unknown or not cfg.names:
         sys.stderr.write(
-            f"lerobot-eval: error: --monitor: unknown monitor {', '.join(unknown) or repr(cfg.type)}; "
+            f"{prog}: error: --monitor: unknown monitor {', '.join(unknown) or repr(cfg.type)}; "
             f"choose from {', '.join(MONITORS)}\n"
         )
         sys.exit(2)
-    single_only = [o for o, v in (("calibration", cfg.calibration), ("calibrate", cfg.calibrate),
+    single_only = [o for o, v in (("calibration", cfg.calibration), ("threshold", cfg.threshold is not None),
+                                  ("calibrate", cfg.calibrate),
                                   ("terminate_on_alarm", cfg.terminate_on_alarm)) if v]
     if single_only and len(cfg.names) > 1:
-        sys.stderr.write(f"lerobot-eval: error: --monitor.{single_only[0]} works with one monitor, got {cfg.type}\n")
+        sys.stderr.write(f"{prog}: error: --monitor.{single_only[0]} works with one monitor, got {cfg.type}\n")
         sys.exit(2)
     if cfg.asynchronous and (len(cfg.names) > 1 or cfg.record_reference):
         sys.stderr.write(
-            "lerobot-eval: error: --monitor.async scores one monitor while the episodes run; with several "
+            f"{prog}: error: --monitor.async scores one monitor while the episodes run; with several "
             "monitors or --monitor.record_reference the scores are computed after the episodes anyway\n"
         )
         sys.exit(2)
     if cfg.asynchronous and cfg.names[0] not in ("pfd", "sampling", "ace"):
-        sys.stderr.write(f"lerobot-eval: error: --monitor.async needs pfd, sampling or ace, got {cfg.type}\n")
+        sys.stderr.write(f"{prog}: error: --monitor.async needs pfd, sampling or ace, got {cfg.type}\n")
         sys.exit(2)
-    if cfg.terminate_on_alarm and not cfg.calibration:
-        sys.stderr.write("lerobot-eval: error: --monitor.terminate_on_alarm needs --monitor.calibration=<file>\n")
+    if cfg.calibration and cfg.threshold is not None:
+        sys.stderr.write(f"{prog}: error: give --monitor.calibration=<file> or --monitor.threshold=<float>, not both\n")
+        sys.exit(2)
+    if cfg.terminate_on_alarm and not cfg.calibration and cfg.threshold is None:
+        sys.stderr.write(
+            f"{prog}: error: --monitor.terminate_on_alarm needs --monitor.calibration=<file> "
+            f"or --monitor.threshold=<float>\n"
+        )
         sys.exit(2)
     return cfg

@@ -99,6 +99,8 @@ class MonitorSession:
                 record = CalibrationRecord.load(self.cfg.calibration)
                 record.check(settings_for(only, self.cfg.window))
                 self.threshold = float(record.threshold)
+            elif self.cfg.threshold is not None:
+                self.threshold = float(self.cfg.threshold)
         return self._monitors
 
     @property

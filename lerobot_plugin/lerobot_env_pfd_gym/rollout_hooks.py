@@ -1,0 +1,375 @@
+"""Hooks into lerobot-rollout (0.6.1): ``--monitor pfd`` on the policy's chunks while a strategy records.
+
+Only when ``lerobot-rollout`` is given a ``--monitor`` option.  Nothing of
+lerobot is copied; three names of ``lerobot.scripts.lerobot_rollout`` are
+wrapped, each looked up by ``rollout()`` at call time:
+
+- ``build_rollout_context``: refuses what cannot honour the alarm (before the
+  robot connects), and adds the score columns (`pfd_gym.data.columns`) to the
+  features the dataset is created with, in the same dict lerobot itself adds
+  ``intervention`` to;
+- ``create_strategy``: after the strategy's ``setup`` the monitor is attached
+  to the policy's chunk method (`pfd_gym.wrapper.tap.PolicyTap`, as the
+  Gymnasium wrappers do), and the dataset's ``add_frame`` / ``save_episode`` /
+  ``clear_episode_buffer`` are wrapped on that dataset instance; ``teardown``
+  gives the policy back and writes ``pfd_rollout.json`` next to the dataset.
+
+Per frame the columns hold the latest inference's raw score, the windowed
+score, the alarm and the inference index.  With
+``--monitor.terminate_on_alarm=true`` the alarm acts: in ``episodic`` it sets
+the strategy's ``exit_early`` event (the right-arrow key), so the alarm's frame
+is the episode's last and the episode is saved; in ``dagger`` it asks for
+``pause_resume`` and then ``correction`` (the space and tab keys), so the
+teleoperator drives from the next-but-one tick and its frames carry lerobot's
+``intervention=True``.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from pfd_gym.data import columns as C
+from pfd_gym.scoring import RunningWindow
+
+from .options import MonitorConfig
+from .session import MonitorSession, to_jsonable
+
+logger = logging.getLogger(__name__)
+
+PROG = "lerobot-rollout"
+#: strategies whose episodes an alarm can end or hand over
+HONOURING = ("episodic", "dagger")
+RECORD_NAME = "pfd_rollout.json"
+
+
+def _refuse(message: str) -> None:
+    sys.stderr.write(f"{PROG}: error: {message}\n")
+    sys.exit(2)
+
+
+def check_options(mcfg: MonitorConfig) -> None:
+    """What lerobot-rollout cannot do with the --monitor options (lerobot-eval can)."""
+    if len(mcfg.names) != 1:
+        _refuse(f"--monitor under lerobot-rollout scores one monitor while the robot runs, got {mcfg.type}")
+    if mcfg.calibrate or mcfg.record_reference:
+        _refuse(
+            "--monitor.calibrate and --monitor.record_reference need the episodes' success, which lerobot-rollout "
+            "does not know; make the calibration record with lerobot-eval --monitor.calibrate=<file> on the same "
+            "checkpoint and pass it with --monitor.calibration=<file>"
+        )
+
+
+def check_rollout_config(cfg) -> None:
+    """Refuse, before any hardware is touched, a rollout the monitor cannot act in."""
+    strategy = cfg.strategy.type
+    if strategy not in HONOURING:
+        _refuse(
+            f"--monitor cannot honour the alarm with --strategy.type={strategy}: "
+            + {
+                "base": "it records no dataset and has no episodes to end",
+                "sentry": "it records continuously and cuts episodes by time, with no one to hand over to",
+                "highlight": "it keeps a ring buffer saved by a key press, with no episodes to end",
+            }.get(strategy, "it is not one the plugin knows")
+            + "; use --strategy.type=episodic (the alarm ends the episode) or --strategy.type=dagger "
+            "(the alarm hands control to the teleoperator)"
+        )
+    inference = getattr(cfg.inference, "type", "sync")
+    if inference != "sync":
+        _refuse(
+            f"--monitor does not work with --inference.type={inference}: real-time chunking computes each chunk "
+            "in a background thread guided by the previous chunk's leftover actions (inference_delay, "
+            "prev_chunk_left_over), which pfd-gym's monitors do not perturb or score, so the scores would not be "
+            "the calibrated ones; use --inference.type=sync (with --monitor.async=true to keep the perturbed "
+            "variants off the control loop's critical path)"
+        )
+    if cfg.use_torch_compile:
+        _refuse("--monitor does not work with --use_torch_compile=true (the compiled chunk method bypasses the "
+                "monitor); leave it off")
+    if cfg.dataset is None:
+        _refuse("--monitor needs a dataset to write its score columns to: give --dataset.repo_id=<user>/rollout_<name>")
+
+
+class RolloutMonitor:
+    """The monitor of one lerobot-rollout run: scores, the dataset's columns, the alarm's action."""
+
+    def __init__(self, mcfg: MonitorConfig):
+        self.cfg = mcfg
+        self.name = mcfg.names[0]
+        self.session = MonitorSession(mcfg)
+        self.window = RunningWindow(mcfg.window)
+        self.tap = None
+        self.strategy = None
+        self.strategy_type = ""
+        self.dataset = None
+        self.threshold = math.inf
+        self.episodes: list[dict] = []
+        self.dataset_root: Path | None = None
+
+    # ---- features
+    def extra_features(self) -> dict[str, dict]:
+        features = {**C.monitor_features(self.name)}
+        for key in (C.EPISODE_SEED, C.END_REASON):
+            features[key] = C.episode_features()[key]
+        C.check_extra_features(features)
+        return features
+
+    # ---- attaching
+    def attach(self, ctx, strategy, strategy_type: str) -> None:
+        from pfd_gym.monitors import AsyncMonitor
+        from pfd_gym.wrapper.tap import PolicyTap
+
+        policy = ctx.policy.policy
+        monitors = self.session.monitors(policy, ctx.policy.preprocessor, ctx.policy.postprocessor)
+        monitor = monitors[self.name]
+        if self.session.threshold is not None:
+            self.threshold = float(self.session.threshold)
+        runner = AsyncMonitor(monitor) if self.cfg.asynchronous else None
+        self.tap = PolicyTap(policy, monitor, runner)
+        self.tap.attach()
+        self.strategy, self.strategy_type = strategy, strategy_type
+        self.dataset = dataset = ctx.data.dataset
+        self.dataset_root = Path(dataset.root)
+        missing = [k for k in self.extra_features() if k not in dataset.features]
+        if missing:
+            raise ValueError(f"--monitor: the dataset lacks the score columns {missing} (a resumed dataset "
+                             f"recorded without --monitor?); record into a new dataset")
+        robot = ctx.hardware.robot_wrapper.inner
+        self._saw_success = False
+        if hasattr(robot, "add_step_listener"):  # pfd-gym's Meta-World robot tells success
+            robot.add_step_listener(self._on_step)
+        original_add, original_save, original_clear = dataset.add_frame, dataset.save_episode, dataset.clear_episode_buffer
+
+        def add_frame(frame, _original=original_add):
+            _original(self._frame(frame))
+            self._after_frame(frame)
+
+        def save_episode(*args, _original=original_save, **kwargs):
+            buffer = dataset.writer.episode_buffer if dataset.writer is not None else None
+            size = buffer["size"] if buffer else 0
+            if size:
+                self._take(wait=True)
+                buffer[C.END_REASON] = [self._end_reason()] * size
+            _original(*args, **kwargs)
+            if size:
+                self._episode_saved(size)
+
+        def clear_episode_buffer(*args, _original=original_clear, **kwargs):
+            _original(*args, **kwargs)
+            self._start_episode()  # a re-recorded episode: the same monitor episode again
+
+        dataset.add_frame, dataset.save_episode = add_frame, save_episode
+        dataset.clear_episode_buffer = clear_episode_buffer
+        if strategy_type == "dagger":
+            self._wrap_dagger_events(strategy._events)
+        self._start_episode()
+        logger.info("pfd-gym: %s monitors every chunk (threshold %s, terminate_on_alarm %s)",
+                    self.name, self.threshold, self.cfg.terminate_on_alarm)
+
+    def release(self) -> None:
+        if self.tap is not None:
+            self.tap.release()
+            self.tap = None
+
+    # ---- episodes
+    def _start_episode(self) -> None:
+        self.episode = int(self.dataset.num_episodes)  # the monitor's episode number: the dataset's episode index
+        if self.tap is not None:
+            self.tap.take_stamped(wait=True)  # inferences of the previous episode not yet taken
+            self.tap.reset_monitor(seed=self.episode)
+        self.window.reset()
+        self.frames: list[dict] = []
+        self.alarm_frame: int | None = None
+        self.handover_frame: int | None = None
+        self._handover_inference = 0
+        self._want_correction = False
+        self.ended_by_alarm = False
+        self._saw_success = False
+
+    def _on_step(self, record: dict) -> None:
+        self._saw_success = self._saw_success or bool(record.get("success"))
+
+    def _end_reason(self) -> str:
+        if self.ended_by_alarm:
+            return "alarm"
+        if self.handover_frame is not None:
+            return "hand-over"
+        return "success" if self._saw_success else "timeout"
+
+    def _episode_saved(self, size: int) -> None:
+        trace = list(self.window.trace)
+        self.episodes.append({
+            "episode_index": self.episode,
+            "monitor_episode": self.episode,
+            "frames": size,
+            "end_reason": self._end_reason(),
+            "raw_score_trace": list(self.window.raw),
+            "score_trace": trace,
+            "max_score": max(trace) if trace else None,
+            "first_alarm": next((i + 1 for i, u in enumerate(trace) if u > self.threshold), None),
+            "alarm_frame": self.alarm_frame,
+            "handover_frame": self.handover_frame,
+            "frame_inference": [f["inference"] for f in self.frames],
+            "frame_intervention": [f["intervention"] for f in self.frames],
+        })
+        self.write_record()
+        self._start_episode()
+
+    # ---- frames
+    def _take(self, wait: bool) -> None:
+        for u, _ in self.tap.take_stamped(wait=wait):
+            if u.shape != (1,):
+                raise ValueError(f"the policy ran on a batch of {u.shape[0]} observations; lerobot-rollout has one")
+            self.window.push(float(u[0]))
+
+    def _info(self) -> dict:
+        p = f"{self.name}_"
+        score = self.window.trace[-1] if self.window.trace else 0.0
+        return {
+            f"{p}raw_score": self.window.raw[-1] if self.window.raw else 0.0,
+            f"{p}score": score,
+            f"{p}alarm": bool(score > self.threshold),
+            f"{p}inference": len(self.window.trace),
+        }
+
+    def _frame(self, frame: dict) -> dict:
+        # synchronous: the frame's chunk was scored when it was computed; asynchronous: the scores in so far
+        self._take(wait=not self.cfg.asynchronous)
+        info = self._info()
+        self._last = info
+        return {
+            **frame,
+            **C.monitor_frame(info, self.name),
+            C.EPISODE_SEED: np.array([self.episode], dtype=np.int64),
+            C.END_REASON: "timeout",  # the episode's real reason is written into every frame at save_episode
+        }
+
+    def _after_frame(self, frame: dict) -> None:
+        p = f"{self.name}_"
+        info = self._last
+        intervention = bool(np.asarray(frame.get(C.INTERVENTION, [False])).reshape(-1)[0])
+        index = len(self.frames)
+        self.frames.append({"inference": info[f"{p}inference"], "intervention": intervention})
+        if not info[f"{p}alarm"] or intervention:
+            return
+        if self.alarm_frame is None:
+            self.alarm_frame = index
+        if not self.cfg.terminate_on_alarm:
+            return
+        if self.strategy_type == "episodic" and not self.ended_by_alarm:
+            self.ended_by_alarm = True
+            self.strategy._events["exit_early"] = True  # what the right-arrow key does
+            logger.info("pfd-gym: alarm at frame %d (score %.4g > %.4g): the episode ends here",
+                        index, info[f"{p}score"], self.threshold)
+        elif self.strategy_type == "dagger" and info[f"{p}inference"] > self._handover_inference:
+            from lerobot.rollout.strategies.dagger import DAggerPhase
+
+            events = self.strategy._events
+            if events.phase == DAggerPhase.AUTONOMOUS:
+                self._handover_inference = info[f"{p}inference"]
+                self.handover_frame = index if self.handover_frame is None else self.handover_frame
+                self._want_correction = True
+                events.request_transition("pause_resume")  # the space key: autonomy paused
+                logger.info("pfd-gym: alarm at frame %d (score %.4g > %.4g): handing over to the teleoperator",
+                            index, info[f"{p}score"], self.threshold)
+
+    def _wrap_dagger_events(self, events) -> None:
+        from lerobot.rollout.strategies.dagger import DAggerPhase
+
+        original = events.consume_transition
+
+        def consume_transition(_original=original):
+            transition = _original()
+            if transition == (DAggerPhase.AUTONOMOUS, DAggerPhase.PAUSED) and self._want_correction:
+                self._want_correction = False
+                events.request_transition("correction")  # the tab key, taken at the next tick
+            return transition
+
+        events.consume_transition = consume_transition
+
+    # ---- the plugin's own record
+    def write_record(self) -> None:
+        if self.dataset_root is None:
+            return
+        record = {
+            "monitor": self.name,
+            "settings": self.session.settings(),
+            "threshold": None if math.isinf(self.threshold) else self.threshold,
+            "window": self.cfg.window,
+            "terminate_on_alarm": self.cfg.terminate_on_alarm,
+            "asynchronous": self.cfg.asynchronous,
+            "strategy": self.strategy_type,
+            "episodes": self.episodes,
+        }
+        path = self.dataset_root / RECORD_NAME
+        path.write_text(json.dumps(to_jsonable(record), indent=1))
+
+
+def _rollout_modules():
+    import lerobot.scripts.lerobot_rollout as module
+
+    mods = [module]
+    main = sys.modules.get("__main__")
+    if getattr(getattr(main, "__spec__", None), "name", "") == "lerobot.scripts.lerobot_rollout":
+        mods.append(main)  # python -m lerobot.scripts.lerobot_rollout
+    return mods
+
+
+class _DatasetFactory:
+    """Stands for ``LeRobotDataset`` inside ``build_rollout_context``: ``create`` gets the score features."""
+
+    def __init__(self, real, extra: dict):
+        self._real, self._extra = real, extra
+
+    def create(self, *args, features, **kwargs):
+        features.update(self._extra)  # the dict the engine and the strategy read, as lerobot adds intervention
+        return self._real.create(*args, features=features, **kwargs)
+
+    def __getattr__(self, name):
+        return getattr(self._real, name)
+
+
+def install_rollout_hooks(mcfg: MonitorConfig) -> RolloutMonitor:
+    from lerobot.rollout import context as context_module
+
+    check_options(mcfg)
+    monitor = RolloutMonitor(mcfg)
+    for module in _rollout_modules():
+        original_build = module.build_rollout_context
+        original_create = module.create_strategy
+
+        def build_rollout_context(cfg, *args, _original=original_build, **kwargs):
+            check_rollout_config(cfg)
+            real = context_module.LeRobotDataset
+            context_module.LeRobotDataset = _DatasetFactory(real, monitor.extra_features())
+            try:
+                return _original(cfg, *args, **kwargs)
+            finally:
+                context_module.LeRobotDataset = real
+
+        def create_strategy(config, _original=original_create):
+            strategy = _original(config)
+            setup, teardown = strategy.setup, strategy.teardown
+
+            def monitored_setup(ctx):
+                setup(ctx)
+                monitor.attach(ctx, strategy, config.type)
+
+            def monitored_teardown(ctx):
+                try:
+                    teardown(ctx)
+                finally:
+                    monitor.release()
+                    monitor.write_record()
+
+            strategy.setup, strategy.teardown = monitored_setup, monitored_teardown
+            return strategy
+
+        module.build_rollout_context = build_rollout_context
+        module.create_strategy = create_strategy
+    return monitor
