@@ -176,13 +176,20 @@ def test_alarm_at_a_forced_threshold_ends_the_episode_at_the_alarms_frame(checkp
     np.testing.assert_allclose(np.clip(actions, -1, 1), [s["action"] for s in steps], atol=1e-6)
 
 
+@pytest.fixture(scope="module")
+def seeded_runs(checkpoint, tmp_path_factory):
+    """The same episode (torch seed 0) without --monitor and with it."""
+    root = tmp_path_factory.mktemp("seeded")
+    run_rollout(checkpoint, root / "plain", *EPISODIC, seeded=True)
+    run_rollout(checkpoint, root / "monitored", *EPISODIC, "--monitor", "pfd", seeded=True)
+    return root
+
+
 @pytest.mark.slow
-def test_without_monitor_the_dataset_is_plain_lerobots_and_the_monitor_changes_no_lerobot_column(checkpoint, tmp_path):
-    run_rollout(checkpoint, tmp_path / "plain", *EPISODIC, seeded=True)
-    run_rollout(checkpoint, tmp_path / "monitored", *EPISODIC, "--monitor", "pfd", seeded=True)
-    ds, log, record = load(tmp_path / "plain")
-    ref, _, _ = load(tmp_path / "monitored")
-    assert record is None and not (tmp_path / "plain" / "ds" / "pfd_rollout.json").exists()
+def test_without_monitor_the_dataset_is_plain_lerobots_and_the_monitor_changes_no_lerobot_column(seeded_runs):
+    ds, log, record = load(seeded_runs / "plain")
+    ref, _, _ = load(seeded_runs / "monitored")
+    assert record is None and not (seeded_runs / "plain" / "ds" / "pfd_rollout.json").exists()
     assert not any(k.startswith("pfd.") for k in ds.features)
     # the monitored dataset has lerobot's features plus the score columns; the plain one lerobot's only
     assert {k: v for k, v in ref.features.items() if k not in SCORE_COLUMNS} == ds.features
@@ -193,6 +200,23 @@ def test_without_monitor_the_dataset_is_plain_lerobots_and_the_monitor_changes_n
         np.testing.assert_array_equal(plain[key], monitored[key], err_msg=key)
     steps = [x for x in log if x["event"] == "step"]
     np.testing.assert_allclose(np.clip(plain["action"], -1, 1), [s["action"] for s in steps], atol=1e-6)
+
+
+@pytest.mark.slow
+def test_async_scores_equal_sync_scores_and_the_actions_stay_the_policys(checkpoint, seeded_runs, tmp_path):
+    _, seconds = run_rollout(checkpoint, tmp_path, *EPISODIC, "--monitor", "pfd", "--monitor.async=true", seeded=True)
+    print(f"lerobot-rollout episodic --monitor pfd --monitor.async=true, 1 x {STEPS} steps: {seconds:.1f} s")
+    ds, _, record = load(tmp_path)
+    sync, _, sync_record = load(seeded_runs / "monitored")
+    assert record["asynchronous"] and ds.features == sync.features
+    np.testing.assert_array_equal(record["episodes"][0]["raw_score_trace"], sync_record["episodes"][0]["raw_score_trace"])
+    a, b = lerobot_columns(ds), lerobot_columns(sync)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key], err_msg=key)
+    # a score arrives when its worker is done: a frame holds the latest score in, never a later one
+    lag = np.array(column(sync, C.inference_column())) - np.array(column(ds, C.inference_column()))
+    assert (lag >= 0).all()
+    print(f"async: frames whose score was still computing: {int((lag > 0).sum())} of {STEPS}")
 
 
 def test_without_monitor_the_plugin_hooks_nothing(monkeypatch):
