@@ -256,30 +256,28 @@ def _steps(path):
     return sum('"event": "step"' in x for x in path.read_text().splitlines()) if path.exists() else 0
 
 
-@pytest.mark.slow
-def test_dagger_alarm_hands_over_to_the_expert_and_marks_the_interventions(checkpoint, scored, tmp_path):
-    _, _, ref_record = load(scored)
-    threshold = forced_threshold(ref_record)
+def start_dagger(checkpoint, run, threshold, *extra):
     cmd = rollout_cmd(
-        checkpoint, tmp_path, "--strategy.type=dagger", "--strategy.record_autonomous=true",
-        "--strategy.smooth_handover=false", "--teleop.type=metaworld_expert", "--robot.episode_length=200",
-        "--dataset.num_episodes=1", "--monitor", "pfd", f"--monitor.threshold={threshold!r}",
-        "--monitor.terminate_on_alarm=true",
+        checkpoint, run, "--strategy.type=dagger", *extra, "--strategy.smooth_handover=false",
+        "--teleop.type=metaworld_expert", "--robot.episode_length=200", "--dataset.num_episodes=1",
+        "--monitor", "pfd", f"--monitor.threshold={threshold!r}", "--monitor.terminate_on_alarm=true",
     )
-    env = run_env(tmp_path)
+    env = run_env(run)
     env.pop("DISPLAY", None), env.pop("WAYLAND_DISPLAY", None)
-    master, slave = pty.openpty()
+    master, slave = pty.openpty()  # lerobot reads DAgger's keys (Esc: stop) from its terminal without a display
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, stdin=slave, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
     os.close(slave)
-    out = _Lines(proc.stdout)
-    log_path = tmp_path / "robot.jsonl"
+    return proc, _Lines(proc.stdout), master, t0
+
+
+def stop_after_corrections(proc, out, master, log_path, n_steps):
     try:
         out.wait_for("handing over to the teleoperator", proc)
         out.wait_for("paused -> correcting", proc)
         n = _steps(log_path)
         deadline = time.monotonic() + 300
-        while _steps(log_path) < n + 8 and time.monotonic() < deadline and proc.poll() is None:
+        while _steps(log_path) < n + n_steps and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.05)
         os.write(master, b"\x1b")  # Esc: stop
         proc.wait(timeout=300)
@@ -288,6 +286,14 @@ def test_dagger_alarm_hands_over_to_the_expert_and_marks_the_interventions(check
             proc.kill()
         os.close(master)
     assert proc.returncode == 0, "".join(out.lines[-40:])
+
+
+@pytest.mark.slow
+def test_dagger_alarm_hands_over_to_the_expert_and_marks_the_interventions(checkpoint, scored, tmp_path):
+    _, _, ref_record = load(scored)
+    threshold = forced_threshold(ref_record)
+    proc, out, master, t0 = start_dagger(checkpoint, tmp_path, threshold, "--strategy.record_autonomous=true")
+    stop_after_corrections(proc, out, master, tmp_path / "robot.jsonl", 8)
     ds, log, record = load(tmp_path)
     flags = [bool(ds[i]["intervention"]) for i in range(ds.num_frames)]
     print(f"lerobot-rollout dagger --monitor: {ds.num_frames} frames, {sum(flags)} interventions from frame "
@@ -309,6 +315,32 @@ def test_dagger_alarm_hands_over_to_the_expert_and_marks_the_interventions(check
         np.testing.assert_array_equal(np.float32(step["state"][:4]), ds[i]["observation.state"].numpy())
         want = np.clip(expert.get_action(np.array(step["state"])), -1, 1)
         np.testing.assert_allclose(ds[i]["action"].numpy(), want, atol=1e-6)
+
+
+@pytest.mark.slow
+def test_dagger_corrections_only_the_alarm_hands_over_and_the_expert_frames_are_recorded(checkpoint, scored, tmp_path):
+    """lerobot's default DAgger mode (record_autonomous=false) records only the corrections."""
+    _, _, ref_record = load(scored)
+    threshold = forced_threshold(ref_record)
+    proc, out, master, t0 = start_dagger(checkpoint, tmp_path, threshold, "--strategy.record_autonomous=false")
+    stop_after_corrections(proc, out, master, tmp_path / "robot.jsonl", 8)
+    ds, log, record = load(tmp_path)
+    flags = [bool(ds[i]["intervention"]) for i in range(ds.num_frames)]
+    print(f"lerobot-rollout dagger corrections-only --monitor: {ds.num_frames} frames, all interventions, "
+          f"{time.perf_counter() - t0:.1f} s")
+    assert ds.num_episodes == 1 and all(flags) and len(flags) >= 8
+    assert set(column(ds, C.END_REASON)) == {"hand-over"} and set(column(ds, C.inference_column())) == {2}
+    assert all(column(ds, C.alarm_column()))
+    (episode,) = record["episodes"]
+    assert episode["first_alarm"] == 2 and episode["alarm_frame"] is None  # the policy's frames are not recorded
+    steps = [x for x in log if x["event"] == "step"]
+    # the policy's 11 steps (the alarm at the 11th, the second inference), one paused tick, then the expert's
+    expert = pfd_gym.envs.make_expert("drawer-open-v3")
+    for i in range(ds.num_frames):
+        step = steps[12 + i]
+        np.testing.assert_array_equal(np.float32(step["state"][:4]), ds[i]["observation.state"].numpy())
+        np.testing.assert_allclose(ds[i]["action"].numpy(), np.clip(expert.get_action(np.array(step["state"])), -1, 1),
+                                   atol=1e-6)
 
 
 @pytest.mark.parametrize(

@@ -163,6 +163,17 @@ class RolloutMonitor:
             _original(*args, **kwargs)
             self._start_episode()  # a re-recorded episode: the same monitor episode again
 
+        engine = ctx.policy.inference
+        original_get_action = engine.get_action
+
+        def get_action(obs_frame, _original=original_get_action):
+            action = _original(obs_frame)
+            self._tick()  # every policy tick, recorded or not (dagger's corrections-only mode records none)
+            return action
+
+        engine.get_action = get_action
+        self._records_policy_frames = strategy_type == "episodic" or bool(
+            getattr(strategy.config, "record_autonomous", False))
         dataset.add_frame, dataset.save_episode = add_frame, save_episode
         dataset.clear_episode_buffer = clear_episode_buffer
         if strategy_type == "dagger":
@@ -185,7 +196,9 @@ class RolloutMonitor:
         self.window.reset()
         self.frames: list[dict] = []
         self.alarm_frame: int | None = None
+        self.alarm_inference: int | None = None
         self.handover_frame: int | None = None
+        self.handed_over = False
         self._handover_inference = 0
         self._want_correction = False
         self.ended_by_alarm = False
@@ -197,7 +210,7 @@ class RolloutMonitor:
     def _end_reason(self) -> str:
         if self.ended_by_alarm:
             return "alarm"
-        if self.handover_frame is not None:
+        if self.handed_over:
             return "hand-over"
         return "success" if self._saw_success else "timeout"
 
@@ -211,7 +224,7 @@ class RolloutMonitor:
             "raw_score_trace": list(self.window.raw),
             "score_trace": trace,
             "max_score": max(trace) if trace else None,
-            "first_alarm": next((i + 1 for i, u in enumerate(trace) if u > self.threshold), None),
+            "first_alarm": self.alarm_inference,
             "alarm_frame": self.alarm_frame,
             "handover_frame": self.handover_frame,
             "frame_inference": [f["inference"] for f in self.frames],
@@ -251,20 +264,26 @@ class RolloutMonitor:
 
     def _after_frame(self, frame: dict) -> None:
         p = f"{self.name}_"
-        info = self._last
         intervention = bool(np.asarray(frame.get(C.INTERVENTION, [False])).reshape(-1)[0])
-        index = len(self.frames)
-        self.frames.append({"inference": info[f"{p}inference"], "intervention": intervention})
-        if not info[f"{p}alarm"] or intervention:
+        self.frames.append({"inference": self._last[f"{p}inference"], "intervention": intervention})
+
+    def _tick(self) -> None:
+        """After the policy's action of this tick: take the scores in and let an alarm act."""
+        self._take(wait=not self.cfg.asynchronous)
+        p = f"{self.name}_"
+        info = self._info()
+        if not info[f"{p}alarm"]:
             return
-        if self.alarm_frame is None:
-            self.alarm_frame = index
+        # the frame this tick's action is recorded in (None where the policy's frames are not recorded)
+        index = len(self.frames) if self._records_policy_frames else None
+        if self.alarm_inference is None:
+            self.alarm_inference, self.alarm_frame = info[f"{p}inference"], index
         if not self.cfg.terminate_on_alarm:
             return
         if self.strategy_type == "episodic" and not self.ended_by_alarm:
             self.ended_by_alarm = True
-            self.strategy._events["exit_early"] = True  # what the right-arrow key does
-            logger.info("pfd-gym: alarm at frame %d (score %.4g > %.4g): the episode ends here",
+            self.strategy._events["exit_early"] = True  # what the right-arrow key does: this frame is the last
+            logger.info("pfd-gym: alarm at frame %s (score %.4g > %.4g): the episode ends here",
                         index, info[f"{p}score"], self.threshold)
         elif self.strategy_type == "dagger" and info[f"{p}inference"] > self._handover_inference:
             from lerobot.rollout.strategies.dagger import DAggerPhase
@@ -273,9 +292,10 @@ class RolloutMonitor:
             if events.phase == DAggerPhase.AUTONOMOUS:
                 self._handover_inference = info[f"{p}inference"]
                 self.handover_frame = index if self.handover_frame is None else self.handover_frame
+                self.handed_over = True
                 self._want_correction = True
                 events.request_transition("pause_resume")  # the space key: autonomy paused
-                logger.info("pfd-gym: alarm at frame %d (score %.4g > %.4g): handing over to the teleoperator",
+                logger.info("pfd-gym: alarm at frame %s (score %.4g > %.4g): handing over to the teleoperator",
                             index, info[f"{p}score"], self.threshold)
 
     def _wrap_dagger_events(self, events) -> None:
