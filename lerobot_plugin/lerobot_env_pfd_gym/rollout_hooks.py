@@ -10,8 +10,10 @@ wrapped, each looked up by ``rollout()`` at call time:
   ``intervention`` to;
 - ``create_strategy``: after the strategy's ``setup`` the monitor is attached
   to the policy's chunk method (`pfd_gym.wrapper.tap.PolicyTap`, as the
-  Gymnasium wrappers do), and the dataset's ``add_frame`` / ``save_episode`` /
-  ``clear_episode_buffer`` are wrapped on that dataset instance; ``teardown``
+  Gymnasium wrappers do), the inference engine's ``get_action`` is wrapped on
+  that instance (the alarm acts at the policy's tick, recorded or not), and the
+  dataset's ``add_frame`` / ``save_episode`` / ``clear_episode_buffer`` are
+  wrapped on that dataset instance (the columns); ``teardown``
   gives the policy back and writes ``pfd_rollout.json`` next to the dataset.
 
 Per frame the columns hold the latest inference's raw score, the windowed
