@@ -186,6 +186,26 @@ def seeded_runs(checkpoint, tmp_path_factory):
 
 
 @pytest.mark.slow
+def test_a_calibration_record_gives_the_threshold_and_one_for_other_weights_is_refused(checkpoint, scored, tmp_path):
+    from pfd_gym.calibration import CalibrationRecord
+
+    _, _, ref_record = load(scored)
+    threshold = forced_threshold(ref_record)
+    settings = ref_record["settings"]["pfd"]
+    CalibrationRecord(threshold=threshold, alpha=0.05, num_rollouts=1, monitor=settings).save(tmp_path / "cal.json")
+    run_rollout(checkpoint, tmp_path / "ok", *EPISODIC, "--monitor", "pfd", f"--monitor.calibration={tmp_path / 'cal.json'}",
+                "--monitor.terminate_on_alarm=true")
+    ds, _, record = load(tmp_path / "ok")
+    assert record["threshold"] == threshold and ds.num_frames == 11
+    assert column(ds, C.END_REASON) == ["alarm"] * 11
+    other = {**settings, "weights": "0" * 24}
+    CalibrationRecord(threshold=threshold, alpha=0.05, num_rollouts=1, monitor=other).save(tmp_path / "other.json")
+    proc, _ = run_rollout(checkpoint, tmp_path / "bad", *EPISODIC, "--monitor", "pfd",
+                          f"--monitor.calibration={tmp_path / 'other.json'}", expect=1)
+    assert "calibration record was made for a policy with other weights" in proc.stderr
+
+
+@pytest.mark.slow
 def test_without_monitor_the_dataset_is_plain_lerobots_and_the_monitor_changes_no_lerobot_column(seeded_runs):
     ds, log, record = load(seeded_runs / "plain")
     ref, _, _ = load(seeded_runs / "monitored")
