@@ -9,27 +9,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from conftest import alarm_metrics_by_hand, auroc_by_hand, window_by_hand
 
 LEROBOT_EVAL = shutil.which("lerobot-eval", path=str(Path(sys.executable).parent))
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    """A tiny random-weight SmolVLA saved as lerobot saves a trained one."""
-    from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config
-
-    out = tmp_path_factory.mktemp("policy")
-    torch.manual_seed(0)
-    config = tiny_smolvla_config()
-    policy = make_policy_from_config(config)
-    pre, post = make_processors(config)
-    policy.save_pretrained(out)
-    pre.save_pretrained(out)
-    post.save_pretrained(out)
-    return out
 
 
 def lerobot_eval(checkpoint, out, *extra, check=True):

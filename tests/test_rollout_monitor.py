@@ -3,50 +3,20 @@
 import json
 import os
 import pty
-import shutil
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 import pfd_gym.envs  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
 from pfd_gym.data import columns as C
 from pfd_gym.scoring import sliding_window
 
-LEROBOT_ROLLOUT = shutil.which("lerobot-rollout", path=str(Path(sys.executable).parent))
-RENAME = '--rename_map={"observation.images.image": "observation.image"}'
+from test_rollout_robot import rollout_cmd  # the same command, robot and dataset flags
 SCORE_COLUMNS = list(C.monitor_features("pfd")) + [C.EPISODE_SEED, C.END_REASON]
 STEPS = 30  # the tiny SmolVLA executes 10 actions per chunk: inferences at frames 0, 10, 20
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    """A tiny random-weight SmolVLA saved as lerobot saves a trained one (64 px image, 4 state, 4 action)."""
-    from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config
-
-    out = tmp_path_factory.mktemp("policy")
-    torch.manual_seed(0)
-    config = tiny_smolvla_config()
-    policy = make_policy_from_config(config)
-    pre, post = make_processors(config)
-    for obj in (policy, pre, post):
-        obj.save_pretrained(out)
-    return out
-
-
-def rollout_cmd(checkpoint, run, *extra):
-    return [
-        LEROBOT_ROLLOUT, f"--policy.path={checkpoint}", "--policy.device=cpu", "--robot.type=metaworld",
-        "--robot.task=drawer-open-v3", "--robot.seed=100", f"--robot.calibration_dir={run / 'calibration'}",
-        f"--robot.log_path={run / 'robot.jsonl'}", RENAME, "--dataset.repo_id=local/rollout_mw",
-        f"--dataset.root={run / 'ds'}", "--dataset.single_task=open the drawer", "--dataset.push_to_hub=false",
-        "--dataset.video=false", "--dataset.fps=30", "--fps=30", "--play_sounds=false",
-        "--return_to_initial_position=false", *extra,
-    ]
 
 
 EPISODIC = ("--strategy.type=episodic", f"--robot.episode_length={STEPS}", "--dataset.num_episodes=1",

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 import pfd_gym.envs  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
 
@@ -105,21 +104,6 @@ def test_bad_robot_settings_are_refused(tmp_path):
 
 
 # ---------------------------------------------------------------- the real lerobot-rollout
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    """A tiny random-weight SmolVLA saved as lerobot saves a trained one (64 px image, 4 state, 4 action)."""
-    from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config
-
-    out = tmp_path_factory.mktemp("policy")
-    torch.manual_seed(0)
-    config = tiny_smolvla_config()
-    policy = make_policy_from_config(config)
-    pre, post = make_processors(config)
-    for obj in (policy, pre, post):
-        obj.save_pretrained(out)
-    return out
 
 
 def rollout_cmd(checkpoint, tmp_path, *extra):
