@@ -6,7 +6,7 @@ import pytest
 
 from lerobot_env_pfd_gym.options import parse_monitor_args, split_monitor_args
 
-from test_plugin import checkpoint, lerobot_eval  # noqa: F401  (the fixture and the subprocess runner)
+from test_plugin import lerobot_eval  # the subprocess runner; the checkpoint fixture is in conftest.py
 
 
 @pytest.mark.parametrize("args", [["--monitor.async=true"], ["--monitor.async"], ["--monitor.asynchronous=true"]])
