@@ -18,7 +18,10 @@ share a scene:
   ``BENCH_EVAL_SEED_BASE`` = 3,000,000, 1,000 per task;
 - monitored data collection (`pfd_gym.data.collect`, ``pfd-collect``, its
   ``--first-seed`` default): from ``COLLECT_SEED_BASE`` = 4,000,000, 1,000
-  per task.
+  per task;
+- the label-free sigma rule (`pfd_gym.sigma_rule`, ``pfd-choose-sigma``,
+  closed-loop rollouts of perturbed variants in distribution): from
+  ``SIGMA_RULE_SEED_BASE`` = 5,000,000, 1,000 per task.
 
 A number here changes the scenes behind every published number (the
 demonstrations the reference policies learnt from, the success table,
@@ -42,6 +45,8 @@ BENCH_ID_SEED_BASE = 2_000_000
 BENCH_EVAL_SEED_BASE = 3_000_000
 #: First seed of monitored data collection (pfd-collect; its ``--first-seed`` default).
 COLLECT_SEED_BASE = 4_000_000
+#: First seed of the label-free sigma rule's rollouts (pfd-choose-sigma; its ``--first-seed`` default).
+SIGMA_RULE_SEED_BASE = 5_000_000
 
 __all__ = [
     "BENCH_EVAL_SEED_BASE",
@@ -50,5 +55,6 @@ __all__ = [
     "DEMO_SEEDS_PER_TASK",
     "DEMO_SEED_BASE",
     "SEEDS_PER_TASK",
+    "SIGMA_RULE_SEED_BASE",
     "SUCCESS_SEED_BASE",
 ]

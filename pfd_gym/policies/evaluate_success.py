@@ -72,8 +72,36 @@ def run_episode(env, policy, preprocessor, postprocessor, seed: int) -> tuple[bo
             return success, steps
 
 
+def variant_runner(policy, perturbation: dict):
+    """``run(seed, k)``: a context in which ``policy`` acts as PFD's perturbed variant k of episode ``seed``.
+
+    ``perturbation`` holds PFD's settings (sigma, num_variants, rank, targets,
+    seed); the factors are the ones a PFD monitor draws for that episode, so
+    the policy executed is one of the variants the monitor compares.  The
+    low-rank paths are hooks removed when the block ends, even on an
+    exception; the weights are never written.
+    """
+    from pfd_gym.monitors import PFD
+    from pfd_gym.perturb.lowrank import perturbed
+
+    monitor = PFD(policy, **perturbation)
+
+    def run(seed: int, k: int):
+        if not 1 <= k < monitor.num_variants:
+            raise ValueError(f"variant {k} out of range 1..{monitor.num_variants - 1}")
+        monitor.reset(seed=seed)
+        return perturbed(policy, monitor.factors, range(k, k + 1), batch_dim=monitor.batch_dims)
+
+    return run
+
+
 def evaluate_job(job: dict) -> dict:
-    """Evaluate one (policy, task, shift) over its seeds; returns per-episode results."""
+    """Evaluate one (policy, task, shift) over its seeds; returns per-episode results.
+
+    With ``job["perturbation"]`` (PFD's settings, see :func:`variant_runner`)
+    episode i runs perturbed variant ``1 + i % (K - 1)`` of its seed's
+    factors instead of the policy itself.
+    """
     import gymnasium as gym
     import torch
 
@@ -82,6 +110,8 @@ def evaluate_job(job: dict) -> dict:
     warnings.filterwarnings("ignore")
     torch.set_num_threads(job["threads"])
     policy, pre, post = _get_policy(job["policy"])
+    perturbation = job.get("perturbation")
+    variant = variant_runner(policy, perturbation) if perturbation else None
     env = gym.make(
         ENV_ID,
         task=job["task"],
@@ -92,9 +122,15 @@ def evaluate_job(job: dict) -> dict:
     )
     results = []
     try:
-        for seed in job["seeds"]:
-            ok, steps = run_episode(env, policy, pre, post, seed)
-            results.append({"seed": seed, "success": ok, "steps": steps})
+        for i, seed in enumerate(job["seeds"]):
+            if variant is None:
+                ok, steps = run_episode(env, policy, pre, post, seed)
+                results.append({"seed": seed, "success": ok, "steps": steps})
+                continue
+            k = 1 + i % (int(perturbation["num_variants"]) - 1)
+            with variant(seed, k):
+                ok, steps = run_episode(env, policy, pre, post, seed)
+            results.append({"seed": seed, "success": ok, "steps": steps, "variant": k})
     finally:
         env.close()
     return {**{k: v for k, v in job.items() if k != "seeds"}, "episodes": results}
@@ -113,8 +149,12 @@ def evaluate(
     progress: bool = True,
     done: list[dict] | None = None,
     on_result=None,
+    perturbation: dict | None = None,
 ) -> list[dict]:
     """Run every (policy, shift, task) job; returns the job results (see `evaluate_job`).
+
+    ``perturbation`` (PFD's settings) runs perturbed variants instead of the
+    policies (`pfd_gym.sigma_rule`).
 
     `done` holds results of an earlier, interrupted run: jobs found there (same
     policy, task, shift, strength, seeds, sizes) are not run again. `on_result`
@@ -148,6 +188,7 @@ def evaluate(
                         max_episode_steps=max_episode_steps,
                         threads=threads,
                         seeds=[success_seed(j, e, first_seed) for e in range(per_task)],
+                        **({"perturbation": dict(perturbation)} if perturbation else {}),
                     )
                 )
     previous = {_job_key(r): r for r in done or []}
@@ -181,7 +222,7 @@ def evaluate(
 def _job_key(job: dict) -> tuple:
     seeds = job["seeds"] if "seeds" in job else [e["seed"] for e in job["episodes"]]
     return (job["policy"], job["task"], job["shift"], float(job["strength"]), int(job["image_size"]),
-            int(job["max_episode_steps"]), tuple(seeds))
+            int(job["max_episode_steps"]), tuple(seeds), json.dumps(job.get("perturbation"), sort_keys=True))
 
 
 def _rate(episodes: list[dict]) -> float:
