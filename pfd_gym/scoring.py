@@ -1,4 +1,4 @@
-"""Raw and windowed uncertainty scores (docs/method.md, items 5-7).
+"""Raw and windowed uncertainty scores (docs/method.md, items 5-7, and their options).
 
 Every function takes numpy arrays or torch tensors and returns the same kind.
 """
@@ -11,63 +11,165 @@ import torch
 ArrayLike = np.ndarray | torch.Tensor
 
 
-def chunk_variance(chunks: ArrayLike) -> ArrayLike:
+#: what a variance score compares (``reduce``); the first is the paper's (docs/method.md, item 5)
+REDUCTIONS = ("mean", "normalized", "position")
+#: how raw scores become U_t (``aggregate``); the first is the paper's (docs/method.md, item 6)
+AGGREGATES = ("padded_mean", "mean", "max")
+#: the action dimensions ``reduce="position"`` keeps: Meta-World's end-effector deltas (x, y, z), not the gripper
+POSITION_DIMS = (0, 1, 2)
+
+
+def check_option(name: str, value, valid: tuple[str, ...]) -> str:
+    """``value`` if it is one of ``valid``, else a ``ValueError`` that lists them."""
+    if not isinstance(value, str) or value not in valid:
+        raise ValueError(f"{name} must be one of {', '.join(repr(v) for v in valid)}; got {value!r}")
+    return value
+
+
+def check_position_dims(position_dims, num_dims: int | None = None) -> tuple[int, ...]:
+    """``position_dims`` as a tuple of distinct indices (in ``range(num_dims)`` when given), else ``ValueError``."""
+    try:
+        dims = tuple(int(j) for j in position_dims)
+    except (TypeError, ValueError):
+        raise ValueError(f"position_dims must be a sequence of action dim indices, got {position_dims!r}") from None
+    bound = num_dims if num_dims is not None else float("inf")
+    if not dims or len(set(dims)) != len(dims) or not all(0 <= j < bound for j in dims):
+        where = f" of the {num_dims} action dims" if num_dims is not None else ""
+        raise ValueError(f"position_dims must be distinct indices{where}, got {list(position_dims)}")
+    return dims
+
+
+def chunk_variance(chunks: ArrayLike, reduce: str = "mean", spread=None, position_dims=POSITION_DIMS) -> ArrayLike:
     """Raw score u_t of K action chunks.
 
     ``chunks`` has shape (K, B, H, d): K variants (or samples), B batch
-    entries, horizon H, action dimension d.  Returns u of shape (B,): the
-    population variance over K (divide by K), averaged over H and d.
+    entries, horizon H, action dimension d.  Returns u of shape (B,), from the
+    population variance over K (divide by K) of every (h, j):
+
+    - ``reduce="mean"`` (the paper): ``u = mean over (h, j) of Var_k[a_hj]``;
+    - ``"normalized"``: ``u = mean over (h, j) of Var_k[a_hj] / spread_j``,
+      ``spread`` (d,) the reference set's per-dimension action variance
+      (:func:`action_spread`), so that every dimension counts in units of its
+      own range; u is then unchanged by any per-dimension affine map of the
+      action space (the policy's normalisation included);
+    - ``"position"``: ``u = mean over (h, j in position_dims) of Var_k[a_hj]``.
 
     Example: two variants that disagree by 2 on one of two action dims:
         >>> import numpy as np
         >>> chunks = np.zeros((2, 1, 1, 2)); chunks[1, 0, 0, 0] = 2.0
         >>> chunk_variance(chunks)  # Var_k = 1 on that dim, 0 on the other
         array([0.5])
+        >>> chunk_variance(chunks, "normalized", spread=[4.0, 1.0])  # (1/4 + 0/1) / 2
+        array([0.125])
+        >>> chunk_variance(chunks, "position", position_dims=[1])  # the other dim only
+        array([0.])
     """
+    check_option("reduce", reduce, REDUCTIONS)
     if chunks.ndim != 4:
         raise ValueError(
             f"chunk_variance expects chunks of shape (K, B, H, d), got shape {tuple(chunks.shape)}"
         )
-    if isinstance(chunks, torch.Tensor):
-        return chunks.var(dim=0, correction=0).mean(dim=(-2, -1))
-    return np.asarray(chunks).var(axis=0, ddof=0).mean(axis=(-2, -1))
+    d = chunks.shape[-1]
+    torch_in = isinstance(chunks, torch.Tensor)
+    var = chunks.var(dim=0, correction=0) if torch_in else np.asarray(chunks).var(axis=0, ddof=0)  # (B, H, d)
+    if reduce == "normalized":
+        if spread is None:
+            raise ValueError("reduce='normalized' needs spread, the reference set's per-dimension action variance")
+        s = np.asarray(spread, dtype=float).ravel()
+        if s.shape != (d,) or not (np.isfinite(s) & (s > 0)).all():
+            raise ValueError(f"spread must be {d} positive finite numbers (one per action dim), got {s.tolist()}")
+        var = var / (torch.as_tensor(s, dtype=var.dtype, device=var.device) if torch_in else s)
+    elif reduce == "position":
+        var = var[..., list(check_position_dims(position_dims, d))]
+    return var.mean(dim=(-2, -1)) if torch_in else var.mean(axis=(-2, -1))
 
 
-def sliding_window(u: ArrayLike, window: int = 5) -> ArrayLike:
-    """Windowed score U_t = (1/T_w) * sum of u over the last T_w inferences.
+def action_spread(actions: ArrayLike) -> np.ndarray:
+    """Per-dimension variance of actions (..., d), all leading axes pooled: ``reduce="normalized"``'s spread.
 
-    The start is zero-padded: U_t divides by ``window`` even when fewer than
-    ``window`` raw scores exist yet.
+    ``actions`` are the executed chunks of a reference set, (inferences, H, d)
+    or any (..., d): every inference and horizon step counts once.  The
+    population variance per dimension; a dimension that does not vary takes
+    the largest variance of the others (as ACE's cell size does), so that it
+    neither divides by zero nor dominates.  Raises ``ValueError`` when no
+    dimension varies or a value is not finite.
+
+    Example: a position dim in [-1, 1] and a gripper that is always closed:
+        >>> action_spread(np.array([[-1.0, 1.0], [1.0, 1.0]]))
+        array([1., 1.])
+        >>> action_spread(np.array([[-1.0, 0.0], [1.0, 4.0]]))
+        array([1., 4.])
+    """
+    a = actions.detach().cpu().double().numpy() if isinstance(actions, torch.Tensor) else np.asarray(actions, float)
+    if a.ndim < 1 or a.size == 0:
+        raise ValueError(f"actions must have shape (..., d) with at least one action, got {a.shape}")
+    flat = a.reshape(-1, a.shape[-1])
+    if not np.isfinite(flat).all():
+        raise ValueError("the reference actions are not all finite")
+    var = flat.var(axis=0)
+    if not (var > 0).any():
+        raise ValueError("the reference actions do not vary along any dimension; there is no spread to normalise by")
+    return np.where(var > 0, var, var.max())
+
+
+def sliding_window(u: ArrayLike, window: int = 5, aggregate: str = "padded_mean") -> ArrayLike:
+    """Windowed score U_t from the raw scores u_tau, tau in [max(1, t-T_w+1), t] (T_w = ``window``).
+
+    - ``aggregate="padded_mean"`` (the paper): ``U_t = (1/T_w) * sum of u_tau``;
+      the start is zero-padded: it divides by T_w even when fewer than T_w
+      raw scores exist yet;
+    - ``"mean"``: the mean of the u_tau that exist, ``sum / min(t, T_w)``;
+    - ``"max"``: ``U_t = max of u_tau`` (max pooling).  Then U_max = max_t u_t
+      and the first alarm is the first u_t above the threshold, whatever T_w.
 
     Example:
         >>> sliding_window(np.array([1.0, 1.0, 1.0, 4.0]), window=2)
         array([0.5, 1. , 1. , 2.5])
+        >>> sliding_window(np.array([1.0, 1.0, 1.0, 4.0]), window=2, aggregate="mean")
+        array([1. , 1. , 1. , 2.5])
+        >>> sliding_window(np.array([3.0, 1.0, 1.0, 4.0]), window=2, aggregate="max")
+        array([3., 3., 1., 4.])
     """
+    check_option("aggregate", aggregate, AGGREGATES)
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
     if u.ndim != 1:
         raise ValueError(f"sliding_window expects a 1-D sequence of raw scores, got shape {tuple(u.shape)}")
     if isinstance(u, torch.Tensor):
+        if aggregate == "max":
+            if not len(u):
+                return u.clone()
+            padded = torch.cat([torch.full((window - 1,), -torch.inf, dtype=u.dtype, device=u.device), u])
+            return padded.unfold(0, window, 1).amax(dim=-1)
         c = torch.cumsum(u, dim=0)
         lagged = torch.cat([torch.zeros(window, dtype=c.dtype, device=c.device), c])[: len(c)]
-        return (c - lagged) / window
+        count = torch.arange(1, len(c) + 1, device=c.device).clamp(max=window) if aggregate == "mean" else window
+        return (c - lagged) / count
     u = np.asarray(u, dtype=float)
+    if aggregate == "max":
+        if not len(u):
+            return u.copy()
+        padded = np.concatenate([np.full(window - 1, -np.inf), u])
+        return np.lib.stride_tricks.sliding_window_view(padded, window).max(axis=-1)
     c = np.cumsum(u)
     lagged = np.concatenate([np.zeros(window), c])[: len(c)]
-    return (c - lagged) / window
+    count = np.minimum(np.arange(1, len(c) + 1), window) if aggregate == "mean" else window
+    return (c - lagged) / count
 
 
 class RunningWindow:
     """Online form of :func:`sliding_window` for one stream of raw scores.
 
     ``push(u_t)`` returns U_t; ``trace`` holds every U_t since the last
-    ``reset()``.  It agrees with ``sliding_window`` on the whole sequence.
+    ``reset()``.  It agrees with ``sliding_window(raw, window, aggregate)`` on
+    the whole sequence, for every ``aggregate``.
     """
 
-    def __init__(self, window: int = 5):
+    def __init__(self, window: int = 5, aggregate: str = "padded_mean"):
         if window < 1:
             raise ValueError(f"window must be >= 1, got {window}")
         self.window = window
+        self.aggregate = check_option("aggregate", aggregate, AGGREGATES)
         self.reset()
 
     def reset(self) -> None:
@@ -76,7 +178,11 @@ class RunningWindow:
 
     def push(self, u: float) -> float:
         self.raw.append(float(u))
-        value = sum(self.raw[-self.window :]) / self.window
+        last = self.raw[-self.window :]
+        if self.aggregate == "max":
+            value = max(last)
+        else:
+            value = sum(last) / (len(last) if self.aggregate == "mean" else self.window)
         self.trace.append(value)
         return value
 
