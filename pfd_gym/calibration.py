@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from .scoring import AGGREGATES, POSITION_DIMS, check_option
+
 # Guards ceil() against (N+1)(1-alpha) landing a rounding error above an integer.
 _EPS = 1e-9
 
@@ -50,10 +52,15 @@ def conformal_threshold(rollout_scores, alpha: float = 0.05) -> float:
     return float(scores[k - 1])
 
 
-def settings_for(monitor, window: int) -> dict[str, Any]:
-    """What a threshold depends on: the monitor's settings and the window length T_w."""
+def settings_for(monitor, window: int, aggregate: str = "padded_mean") -> dict[str, Any]:
+    """What a threshold depends on: the monitor's settings, the window length T_w and its aggregation."""
     settings = monitor if isinstance(monitor, dict) else monitor.settings()
-    return {**settings, "window": int(window)}
+    return {**settings, "window": int(window), "aggregate": check_option("aggregate", aggregate, AGGREGATES)}
+
+
+#: settings that records written before they existed lack: those records were made at these values
+#: (the paper's), so a missing key reads as its value here rather than refusing every older record
+ADDED_SETTINGS: dict[str, Any] = {"aggregate": "padded_mean", "reduce": "mean", "position_dims": list(POSITION_DIMS)}
 
 
 @dataclass
@@ -112,7 +119,9 @@ class CalibrationRecord:
         exempt = set(current.get("calibration_exempt", ())) | set(self.monitor.get("calibration_exempt", ()))
         exempt.add("calibration_exempt")
         keys = (set(current) | set(self.monitor)) - exempt
-        diff = {k: (self.monitor.get(k), current.get(k)) for k in sorted(keys) if self.monitor.get(k) != current.get(k)}
+        recorded = {k: self.monitor.get(k, ADDED_SETTINGS.get(k)) for k in keys}
+        now = {k: current.get(k, ADDED_SETTINGS.get(k)) for k in keys}
+        diff = {k: (recorded[k], now[k]) for k in sorted(keys) if recorded[k] != now[k]}
         if "weights" in diff:
             calibrated, now = diff["weights"]
             raise ValueError(

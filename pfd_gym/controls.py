@@ -35,7 +35,8 @@ def length_control(traces: Sequence) -> list[np.ndarray]:
     depends on t only and strictly increases with it, so U_max = U_T is a
     strictly increasing function of the rollout's number of inferences T:
     the `length` row's AUROC is the AUROC of the episode lengths, ties
-    included, for every window.  Being causal (U_t knows only that t
+    included, for every window and aggregation (U_t grows with t under each
+    of :data:`pfd_gym.scoring.AGGREGATES`).  Being causal (U_t knows only that t
     inferences have passed), two rollouts have the same U_t at every t they
     share: the matched AUROC of a pair is 1/2 when the failure lasts at least
     L_s inferences and 0 when it is shorter.  An alarm U_t > delta means "this
@@ -84,11 +85,12 @@ def evaluate_with_controls(
     window: int = 5,
     draws: int = 200,
     seed: int = 0,
+    aggregate: str = "padded_mean",
 ) -> dict:
     """A method's metrics beside the `length` and `null` controls' on the same rollouts.
 
     Every row is :func:`pfd_gym.evaluation.calibrate_and_evaluate` with the
-    same ``alpha``, ``window`` and ``groups`` (AUROC, matched AUROC when
+    same ``alpha``, ``window``, ``aggregate`` and ``groups`` (AUROC, matched AUROC when
     ``groups`` is given, balanced accuracy, TPR, TNR, detection time, the
     threshold): the method on its raw traces, each control on its own traces
     for the same calibration and evaluation rollouts (the calibration
@@ -114,7 +116,7 @@ def evaluate_with_controls(
     n_cal = len(calibration_raw)
 
     def row(cal, ev):
-        return calibrate_and_evaluate(cal, ev, failed, alpha=alpha, window=window, groups=groups)
+        return calibrate_and_evaluate(cal, ev, failed, alpha=alpha, window=window, groups=groups, aggregate=aggregate)
 
     both = [*calibration_raw, *evaluation_raw]
     length = length_control(both)

@@ -1,8 +1,10 @@
 """One path from raw scores to metrics, shared by every monitor (docs/method.md, items 6-10).
 
 Every function here takes **raw** u_t traces (one array per rollout) and
-applies the window (item 6) itself; the controls of :mod:`pfd_gym.controls`
-go through the same functions.
+applies the window (item 6) itself, with ``aggregate`` choosing how
+(:data:`pfd_gym.scoring.AGGREGATES`; the paper's zero-padded mean by
+default); the controls of :mod:`pfd_gym.controls` go through the same
+functions.
 """
 
 from __future__ import annotations
@@ -17,9 +19,12 @@ from .metrics import matched_alarm_rates, matched_auroc, summarize
 from .scoring import sliding_window
 
 
-def windowed(raw_traces: Sequence, window: int = 5) -> list[np.ndarray]:
-    """U_t traces from raw u_t traces."""
-    return [sliding_window(np.asarray(u, dtype=float), window) for u in raw_traces]
+def windowed(raw_traces: Sequence, window: int = 5, aggregate: str = "padded_mean") -> list[np.ndarray]:
+    """U_t traces from raw u_t traces (:func:`pfd_gym.scoring.sliding_window`)."""
+    # The default is not passed on: a long benchmark run that imported pfd_gym.scoring before ``aggregate``
+    # existed imports this module later, at its evaluation stage, and must still get the paper's window.
+    options = {} if aggregate == "padded_mean" else {"aggregate": aggregate}
+    return [sliding_window(np.asarray(u, dtype=float), window, **options) for u in raw_traces]
 
 
 def max_scores(traces: Sequence) -> np.ndarray:
@@ -34,6 +39,7 @@ def calibrate_and_evaluate(
     alpha: float = 0.05,
     window: int = 5,
     groups: Sequence | None = None,
+    aggregate: str = "padded_mean",
 ) -> dict:
     """Threshold from successful calibration rollouts, then every metric on the evaluation rollouts.
 
@@ -42,6 +48,8 @@ def calibrate_and_evaluate(
     same windowed traces: ``matched_auroc`` (:func:`pfd_gym.metrics.matched_auroc`)
     and, at the same threshold, ``matched_tpr``, ``matched_balanced_accuracy``
     and ``matched_detection_time`` (:func:`pfd_gym.metrics.matched_alarm_rates`).
+    ``window`` and ``aggregate`` make U_t for the threshold and every metric
+    alike (:func:`windowed`).
 
     Example: u = 1 for 2 inferences on successes and for 8 on failures:
         >>> cal = [np.ones(n) for n in [2, 3, 2, 2] * 5]  # 20 successes of 2-3 inferences
@@ -49,9 +57,12 @@ def calibrate_and_evaluate(
         >>> out = calibrate_and_evaluate(cal, ev, [0, 1, 0, 1], groups=["a", "a", "b", "b"])
         >>> out["threshold"], out["auroc"], out["matched_auroc"]  # length alone, nothing in the first 2 steps
         (0.6, 1.0, 0.5)
+        >>> out = calibrate_and_evaluate(cal, ev, [0, 1, 0, 1], groups=["a", "a", "b", "b"], aggregate="mean")
+        >>> out["threshold"], out["auroc"], out["matched_auroc"]  # U_t = 1 from the first step on
+        (1.0, 0.5, 0.5)
     """
-    threshold = conformal_threshold(max_scores(windowed(calibration_raw, window)), alpha)
-    traces = windowed(evaluation_raw, window)
+    threshold = conformal_threshold(max_scores(windowed(calibration_raw, window, aggregate)), alpha)
+    traces = windowed(evaluation_raw, window, aggregate)
     out = summarize(traces, failed, threshold)
     if groups is not None:
         out["matched_auroc"] = matched_auroc(traces, failed, groups, window=None)
@@ -66,13 +77,15 @@ def heldout_false_alarm_rate(
     alpha: float = 0.05,
     window: int = 5,
     confidence: float = 0.95,
+    aggregate: str = "padded_mean",
 ) -> dict:
     """The conformal false-alarm rate on held-out successes, with its binomial interval.
 
     The threshold is calibrated on ``calibration_raw`` (successful
     in-distribution rollouts, item 8); ``heldout_raw`` are other successful
     in-distribution rollouts, not used for the threshold.  A held-out rollout
-    is a false alarm when its U_max exceeds the threshold.  Returns ``rate``
+    is a false alarm when its U_max exceeds the threshold (U_t from ``window``
+    and ``aggregate``, as in :func:`calibrate_and_evaluate`).  Returns ``rate``
     (= flagged / rollouts), ``flagged``, ``num_rollouts``, the Clopper-Pearson
     interval ``low`` / ``high`` at ``confidence`` (``scipy.stats.binomtest``,
     ``method="exact"``), ``pvalue_above_alpha`` (one-sided exact binomial test
@@ -94,8 +107,8 @@ def heldout_false_alarm_rate(
     """
     if not len(heldout_raw):
         raise ValueError("no held-out rollouts: a false-alarm rate needs at least one")
-    threshold = conformal_threshold(max_scores(windowed(calibration_raw, window)), alpha)
-    peaks = max_scores(windowed(heldout_raw, window))
+    threshold = conformal_threshold(max_scores(windowed(calibration_raw, window, aggregate)), alpha)
+    peaks = max_scores(windowed(heldout_raw, window, aggregate))
     if np.isnan(peaks).any():
         raise ValueError("a held-out rollout has no inferences")
     flagged, n = int((peaks > threshold).sum()), len(peaks)

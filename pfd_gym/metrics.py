@@ -3,7 +3,7 @@
 Failures are the positive class.  ``rollout_scores`` are U_max per rollout,
 ``score_traces`` the per-inference U_t of each rollout; :func:`matched_auroc`
 and :func:`matched_alarm_rates` (the length-controlled metrics) take raw u_t
-traces and a window, as :mod:`pfd_gym.evaluation` does.
+traces, a window and its aggregation, as :mod:`pfd_gym.evaluation` does.
 :func:`bootstrap_ci` and :func:`paired_bootstrap_pvalue` resample rollouts
 for intervals and paired comparisons of any of these metrics.
 """
@@ -109,14 +109,15 @@ def summarize(score_traces, failed, threshold: float) -> dict[str, float | int]:
 # ---------------------------------------------------------------- length-controlled AUROC (item 10)
 
 
-def matched_auroc(traces, failed, groups, window: int | None = 5) -> float:
+def matched_auroc(traces, failed, groups, window: int | None = 5, aggregate: str = "padded_mean") -> float:
     """Length-matched AUROC (docs/method.md, item 10): failures are the positive class.
 
     ``traces`` are the **raw** u_t traces of the evaluation rollouts, as
     :func:`pfd_gym.evaluation.calibrate_and_evaluate` takes them; they are
     windowed here with :func:`pfd_gym.scoring.sliding_window` (``window``
-    T_w, zero-padded start).  Pass ``window=None`` for traces that are already
-    windowed U_t (from :func:`pfd_gym.evaluation.windowed`).  ``groups`` (one
+    T_w, ``aggregate`` as there: the paper's zero-padded mean by default).
+    Pass ``window=None`` for traces that are already windowed U_t (from
+    :func:`pfd_gym.evaluation.windowed`).  ``groups`` (one
     label per rollout, e.g. the task) restricts the pairs to one group.
 
     Over every (failure f, success s) pair of the same group, with L_s the
@@ -146,7 +147,7 @@ def matched_auroc(traces, failed, groups, window: int | None = 5) -> float:
         >>> auroc([0.9, 0.4, 0.4, 0.6], [1, 1, 0, 0])  # the ordinary AUROC of the same U_max
         0.625
     """
-    running, lengths, failed, groups = _running_maxima(traces, failed, groups, window)
+    running, lengths, failed, groups = _running_maxima(traces, failed, groups, window, aggregate)
     if not len(lengths):
         return float("nan")
     peak = running[np.arange(len(lengths)), lengths - 1]
@@ -159,7 +160,7 @@ def matched_auroc(traces, failed, groups, window: int | None = 5) -> float:
     return total / pairs if pairs else float("nan")
 
 
-def _running_maxima(traces, failed, groups, window):
+def _running_maxima(traces, failed, groups, window, aggregate="padded_mean"):
     """(running maxima padded with their last value, lengths, failed, groups) of U_t traces."""
     failed = np.asarray(failed, dtype=bool).ravel()
     groups = np.asarray(groups).ravel()
@@ -167,7 +168,7 @@ def _running_maxima(traces, failed, groups, window):
         raise ValueError(f"{len(traces)} traces, {len(failed)} failure labels and {len(groups)} groups")
     scores = [np.asarray(t, dtype=float).ravel() for t in traces]
     if window is not None:
-        scores = [sliding_window(u, window) for u in scores]
+        scores = [sliding_window(u, window, aggregate) for u in scores]
     lengths = np.array([len(u) for u in scores], dtype=int)
     if len(lengths) and lengths.min() == 0:
         raise ValueError(f"rollout {int(np.argmin(lengths))} has no inferences: it has no windowed maximum to compare")
@@ -191,8 +192,9 @@ def _pairs(failed, groups):
             yield fails, succs
 
 
-def matched_alarm_rates(traces, failed, groups, threshold: float, window: int | None = 5) -> dict[str, float]:
-    """Alarm metrics at a threshold, length-controlled as :func:`matched_auroc` is.
+def matched_alarm_rates(traces, failed, groups, threshold: float, window: int | None = 5,
+                        aggregate: str = "padded_mean") -> dict[str, float]:
+    """Alarm metrics at a threshold, length-controlled as :func:`matched_auroc` is (same ``window``, ``aggregate``).
 
     Over the same (failure f, success s) pairs of one group, the failure
     counts as detected in the pair when it raised an alarm (U_t > threshold)
@@ -215,7 +217,7 @@ def matched_alarm_rates(traces, failed, groups, threshold: float, window: int | 
         >>> round(out["matched_detection_time"], 2)  # (100 * 4/5 + 100 * 2/3 + 100 * 2/5) / 3
         62.22
     """
-    running, lengths, failed, groups = _running_maxima(traces, failed, groups, window)
+    running, lengths, failed, groups = _running_maxima(traces, failed, groups, window, aggregate)
     succ = ~failed
     tnr = float((running[succ, lengths[succ] - 1] <= threshold).mean()) if succ.any() else float("nan")
     hits, pairs, times = 0, 0, []

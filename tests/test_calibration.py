@@ -50,3 +50,39 @@ def test_load_rejects_other_json(tmp_path):
     path.write_text("{}")
     with pytest.raises(ValueError, match="not a pfd-gym calibration record"):
         CalibrationRecord.load(path)
+
+
+# ---- the aggregation and the reduction are part of what a threshold depends on
+def test_settings_for_records_the_aggregation_and_refuses_a_bad_one():
+    from pfd_gym.calibration import settings_for
+
+    assert settings_for(SETTINGS, 5) == {**SETTINGS, "window": 5, "aggregate": "padded_mean"}
+    assert settings_for(SETTINGS, 3, "max")["aggregate"] == "max"
+    with pytest.raises(ValueError, match="aggregate must be one of 'padded_mean', 'mean', 'max'"):
+        settings_for(SETTINGS, 5, "sum")
+
+
+def test_a_record_is_refused_for_another_aggregation_or_reduction(tmp_path):
+    from pfd_gym.calibration import settings_for
+
+    path = CalibrationRecord.from_scores(range(1, 20), 0.05, settings_for(SETTINGS, 5, "max")).save(tmp_path / "c.json")
+    CalibrationRecord.load(path, monitor=settings_for(SETTINGS, 5, "max"))
+    with pytest.raises(ValueError, match="aggregate: calibrated 'max', now 'padded_mean'"):
+        CalibrationRecord.load(path, monitor=settings_for(SETTINGS, 5))
+    normalized = dict(SETTINGS, reduce="normalized")
+    path = CalibrationRecord.from_scores(range(1, 20), 0.05, settings_for(normalized, 5)).save(tmp_path / "n.json")
+    with pytest.raises(ValueError, match="reduce: calibrated 'normalized', now 'mean'"):
+        CalibrationRecord.load(path, monitor=settings_for(dict(SETTINGS, reduce="mean"), 5))
+
+
+def test_a_record_from_before_the_options_reads_as_the_papers_setting(tmp_path):
+    from pfd_gym.calibration import settings_for
+
+    old = dict(SETTINGS, window=5)  # no aggregate, reduce or position_dims: written before they existed
+    path = CalibrationRecord.from_scores(range(1, 20), 0.05, old).save(tmp_path / "old.json")
+    now = settings_for(dict(SETTINGS, reduce="mean", position_dims=[0, 1, 2]), 5)
+    CalibrationRecord.load(path, monitor=now)
+    with pytest.raises(ValueError, match="aggregate: calibrated 'padded_mean', now 'mean'"):
+        CalibrationRecord.load(path, monitor=settings_for(SETTINGS, 5, "mean"))
+    with pytest.raises(ValueError, match="reduce: calibrated 'mean', now 'position'"):
+        CalibrationRecord.load(path, monitor=dict(now, reduce="position"))

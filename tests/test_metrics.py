@@ -220,3 +220,64 @@ def test_paired_pvalue_for_the_matched_auroc():
     null = [rng.random(n) for n in lengths]
     fn = metrics.matched_auroc
     assert metrics.paired_bootstrap_pvalue(fn, informative, null, failed, groups, n_boot=300) < 0.01
+
+
+# ---------------------------------------------------------------- the aggregation option (issue 13, point 4)
+def _same(a: dict, b: dict) -> None:
+    # metrics rows hold NaN where a rate has nothing to count; NaN == NaN here
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k] == b[k] or (math.isnan(a[k]) and math.isnan(b[k])), k
+
+
+@pytest.mark.parametrize("aggregate", ["padded_mean", "mean", "max"])
+def test_matched_metrics_window_raw_traces_with_the_given_aggregation(aggregate):
+    from pfd_gym.evaluation import windowed
+
+    rng = np.random.default_rng(5)
+    raw = [rng.random(n) for n in (3, 7, 4, 6, 2, 8)]
+    failed, groups = [1, 1, 0, 0, 0, 1], ["a", "a", "a", "b", "b", "b"]
+    U = windowed(raw, 3, aggregate)
+    assert metrics.matched_auroc(raw, failed, groups, window=3, aggregate=aggregate) == \
+        metrics.matched_auroc(U, failed, groups, window=None)
+    assert metrics.matched_alarm_rates(raw, failed, groups, 0.5, window=3, aggregate=aggregate) == \
+        metrics.matched_alarm_rates(U, failed, groups, 0.5, window=None)
+
+
+def test_calibrate_and_evaluate_uses_one_aggregation_for_threshold_and_metrics():
+    from pfd_gym.evaluation import calibrate_and_evaluate, heldout_false_alarm_rate
+    from pfd_gym.scoring import sliding_window
+
+    # 20 calibration successes peaking at u = 1 on their first step, then 0
+    cal = [np.array([1.0, 0.0, 0.0]) for _ in range(20)]
+    ev = [np.array([1.0, 0.0]), np.array([0.0, 3.0, 0.0]), np.array([0.0, 0.0])]
+    failed = [0, 1, 0]
+    out = {a: calibrate_and_evaluate(cal, ev, failed, window=2, aggregate=a) for a in ("padded_mean", "mean", "max")}
+    # threshold = U_max of the calibration rollouts: 1/2 (padded), 1 (mean and max: U_1 = u_1)
+    assert [out[a]["threshold"] for a in ("padded_mean", "mean", "max")] == [0.5, 1.0, 1.0]
+    # the failure's U: padded and mean [0, 1.5, 1.5], max [0, 3, 3] -> alarm at t = 2 in each
+    for a, row in out.items():
+        U = [sliding_window(u, 2, a) for u in ev]
+        assert row["tpr"] == 1.0 and row["detection_time"] == pytest.approx(100 * 2 / 3), a
+        assert row["auroc"] == metrics.auroc([u.max() for u in U], failed)
+    _same(out["padded_mean"], calibrate_and_evaluate(cal, ev, failed, window=2))
+    held = heldout_false_alarm_rate(cal, [np.array([0.0, 1.5])], window=2, aggregate="max")
+    assert held["threshold"] == 1.0 and held["flagged"] == 1
+    with pytest.raises(ValueError, match="aggregate must be one of"):
+        calibrate_and_evaluate(cal, ev, failed, aggregate="median")
+
+
+def test_controls_go_through_the_methods_aggregation():
+    from pfd_gym.controls import evaluate_with_controls
+    from pfd_gym.evaluation import calibrate_and_evaluate
+
+    rng = np.random.default_rng(6)
+    cal = [rng.random(n) for n in [2, 3, 2, 2] * 5]
+    ev = [rng.random(n) for n in (2, 8, 3, 8)]
+    failed, groups = [0, 1, 0, 1], ["a", "a", "b", "b"]
+    out = evaluate_with_controls(cal, ev, failed, groups, window=3, draws=5, aggregate="max")
+    _same(out["method"], calibrate_and_evaluate(cal, ev, failed, window=3, groups=groups, aggregate="max"))
+    lengths = [np.arange(1.0, len(u) + 1) for u in (*cal, *ev)]  # u_t = t, so max pooling gives U_t = t
+    _same(out["length"], calibrate_and_evaluate(lengths[:20], lengths[20:], failed, window=3, groups=groups,
+                                                aggregate="max"))
+    assert out["length"]["threshold"] == 3.0
