@@ -115,11 +115,7 @@ class RolloutMonitor:
 
     # ---- features
     def extra_features(self) -> dict[str, dict]:
-        features = {**C.monitor_features(self.name)}
-        for key in (C.EPISODE_SEED, C.END_REASON):
-            features[key] = C.episode_features()[key]
-        C.check_extra_features(features)
-        return features
+        return C.recorded_features(self.name)
 
     # ---- attaching
     def attach(self, ctx, strategy, strategy_type: str) -> None:
@@ -156,7 +152,7 @@ class RolloutMonitor:
             size = buffer["size"] if buffer else 0
             if size:
                 self._take(wait=True)
-                buffer[C.END_REASON] = [self._end_reason()] * size
+                C.set_end_reason(buffer, self._end_reason())
             _original(*args, **kwargs)
             if size:
                 self._episode_saved(size)
@@ -210,11 +206,7 @@ class RolloutMonitor:
         self._saw_success = self._saw_success or bool(record.get("success"))
 
     def _end_reason(self) -> str:
-        if self.ended_by_alarm:
-            return "alarm"
-        if self.handed_over:
-            return "hand-over"
-        return "success" if self._saw_success else "timeout"
+        return C.end_reason(alarm=self.ended_by_alarm, handover=self.handed_over, success=self._saw_success)
 
     def _episode_saved(self, size: int) -> None:
         trace = list(self.window.trace)
@@ -257,12 +249,8 @@ class RolloutMonitor:
         self._take(wait=not self.cfg.asynchronous)
         info = self._info()
         self._last = info
-        return {
-            **frame,
-            **C.monitor_frame(info, self.name),
-            C.EPISODE_SEED: np.array([self.episode], dtype=np.int64),
-            C.END_REASON: "timeout",  # the episode's real reason is written into every frame at save_episode
-        }
+        # the episode's real end reason is written into every frame at save_episode
+        return {**frame, **C.recorded_frame(info, self.name, self.episode)}
 
     def _after_frame(self, frame: dict) -> None:
         p = f"{self.name}_"

@@ -1,11 +1,13 @@
 """The dataset columns a monitored recording carries, defined once.
 
 Every writer of monitored LeRobotDatasets (``pfd-collect``,
-``pfd-score-dataset``, and later ``lerobot-rollout --monitor`` and
+``pfd-score-dataset``, ``lerobot-rollout --monitor`` and
 ``lerobot-eval --eval.recording=true --monitor``) declares its extra features
 with `monitor_features` / `episode_features` and fills them with
 `monitor_frame`, so that a reader finds the same names, dtypes and shapes
-whoever wrote the dataset.
+whoever wrote the dataset.  The two lerobot paths, where lerobot's own loop
+adds the frames, share `recorded_features`, `recorded_frame`, `end_reason`
+and `set_end_reason`.
 
 lerobot 0.6.1 rules these follow: an extra feature must not start with
 ``observation`` or ``action`` (policies would take it as an input), and
@@ -132,6 +134,49 @@ def episode_frame(
     }
 
 
+def recorded_features(name: str = DEFAULT_MONITOR) -> dict[str, dict]:
+    """The features a monitor adds to a dataset whose frames lerobot's own loop builds
+    (``lerobot-rollout --monitor``, ``lerobot-eval --eval.recording=true --monitor``): the score
+    columns and the episode's seed and end reason.  lerobot writes ``intervention`` (dagger) and
+    ``next.*`` (lerobot-eval) itself."""
+    ep = episode_features()
+    features = {**monitor_features(name), EPISODE_SEED: ep[EPISODE_SEED], END_REASON: ep[END_REASON]}
+    check_extra_features(features)
+    return features
+
+
+#: What `recorded_frame` puts in the end-reason column: lerobot's loop adds a frame before it knows
+#: how the episode ends, so the writer replaces it in the episode buffer with `set_end_reason`.
+PENDING_END_REASON = "timeout"
+
+
+def recorded_frame(info: dict, name: str, seed: int) -> dict[str, Any]:
+    """The `recorded_features` columns of one frame (the end reason still `PENDING_END_REASON`)."""
+    return {
+        **monitor_frame(info, name),
+        EPISODE_SEED: np.array([int(seed)], dtype=np.int64),
+        END_REASON: PENDING_END_REASON,
+    }
+
+
+def end_reason(*, alarm: bool, success: bool, handover: bool = False) -> str:
+    """Why an episode ended: the alarm ended it, else control was handed over at the alarm, else the
+    env reported a success in it, else it ran out (time limit, or the env ended it without success)."""
+    if alarm:
+        return "alarm"
+    if handover:
+        return "hand-over"
+    return "success" if success else "timeout"
+
+
+def set_end_reason(episode_buffer: dict, reason: str) -> None:
+    """Write ``reason`` into every frame of lerobot's episode buffer (``dataset.writer.episode_buffer``),
+    just before ``save_episode`` stacks it."""
+    if reason not in END_REASONS:
+        raise ValueError(f"end reason must be one of {END_REASONS}, got {reason!r}")
+    episode_buffer[END_REASON] = [reason] * episode_buffer["size"]
+
+
 def check_extra_features(features: dict[str, dict]) -> None:
     """Refuse extra feature names lerobot would feed to policies (``observation*`` / ``action*``)."""
     bad = [k for k in features if k.startswith(("observation", "action"))]
@@ -146,15 +191,20 @@ __all__ = [
     "END_REASONS",
     "EPISODE_SEED",
     "INTERVENTION",
+    "PENDING_END_REASON",
     "REWARD",
     "SUCCESS",
     "alarm_column",
     "check_extra_features",
+    "end_reason",
     "episode_features",
     "episode_frame",
     "inference_column",
     "monitor_features",
     "monitor_frame",
     "raw_score_column",
+    "recorded_features",
+    "recorded_frame",
     "score_column",
+    "set_end_reason",
 ]
