@@ -6,7 +6,11 @@ Traces file ``monitor_traces.json``::
      "thresholds": {"pfd": 0.012 | null},
      "episodes": [{"task_group": "mw4", "task_id": 0, "episode_ix": 0, "seed": 1000, "success": true,
                    "monitors": {"pfd": {"raw": [u_1, ...], "score": [U_1, ...], "max_score": U_max,
-                                        "first_alarm": 3 | null}}}, ...]}
+                                        "first_alarm": 3 | null}},
+                   "recording": {"root": ".../recordings/mw4_0/env_0", "episode_index": 0, "frames": 31,
+                                 "end_reason": "alarm", "first_alarm_frame": 30}}, ...]}
+
+``recording`` only with ``--eval.recording=true`` (where lerobot saved the episode; see `eval_recording`).
 """
 
 from __future__ import annotations
@@ -92,6 +96,7 @@ def write(session: MonitorSession, output_dir: str | Path) -> dict:
                     }
                     for name in cfg.names
                 },
+                **({"recording": e.dataset} if e.dataset is not None else {}),
             }
             for e in session.episodes
         ],

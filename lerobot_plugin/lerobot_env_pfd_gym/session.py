@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -28,14 +29,58 @@ class Episode:
     success: bool
     raw: dict[str, list[float]] = field(default_factory=dict)
     recording: Any = None
+    #: where --eval.recording=true saved it: root, episode_index, frames, end_reason, first_alarm_frame
+    dataset: dict | None = None
+
+
+def with_final_infos(final_info: dict, step_info: dict, mask: np.ndarray, num_envs: int) -> dict:
+    """``final_info`` with the last-step infos of the sub-envs in ``mask`` (those the alarm ended), as a
+    SAME_STEP vector env fills it for the sub-envs it ends itself.  lerobot 0.6.1's rollout reads success
+    from ``final_info["is_success"]`` whenever ``final_info`` is there, and an empty one counts as success
+    for every sub-env (its default ``[False] * n`` is a list, so ``bool()`` of it is True)."""
+    out = dict(final_info)
+    for key, value in step_info.items():
+        if key.startswith("_") or key in ("final_obs", "final_info"):
+            continue
+        if not isinstance(value, np.ndarray) or value.shape[:1] != (num_envs,):
+            continue
+        have = out.get(key)
+        if have is None:
+            merged = np.array(value, copy=True)
+        else:
+            merged = np.array(have, copy=True)
+            merged[mask] = value[mask]
+        out[key] = merged
+        out[f"_{key}"] = np.asarray(out.get(f"_{key}", np.zeros(num_envs, dtype=bool)), dtype=bool) | mask
+    return out
 
 
 class EpisodeCollector(PFDMonitorVectorWrapper):
-    """Keeps each sub-env's first episode (lerobot's rollout discards the rest)."""
+    """Keeps each sub-env's first episode (lerobot's rollout discards the rest), the last step's info
+    and the monitor's episode number of each sub-env's first episode (for the recorded datasets)."""
 
     def __init__(self, *args, **kwargs):
         super().__init__(*args, **kwargs)
         self.first: dict[int, dict] = {}
+        self.last_info: dict = {}
+        self.first_seeds: list[int] = []
+
+    def reset(self, **kwargs):
+        obs, info = super().reset(**kwargs)
+        self.first_seeds = list(self.monitor.episodes or [])
+        self.last_info = info
+        return obs, info
+
+    def step(self, actions):
+        out = super().step(actions)
+        self.last_info = out[4]
+        return out
+
+    def _reset_after_alarm(self, obs, info, mask):
+        step_info = info
+        obs, info = super()._reset_after_alarm(obs, info, mask)
+        info["final_info"] = with_final_infos(info["final_info"], step_info, mask, self.num_envs)
+        return obs, info
 
     def _episode_ended(self, index, summary):
         if index not in self.first:
@@ -60,6 +105,8 @@ class MonitorSession:
         self._monitors: dict[str, Any] | None = None
         self.threshold: float | None = None
         self._policy = None
+        #: dataset roots --eval.recording=true created in this run (a later batch appends to them)
+        self.recorded_roots: set[str] = set()
 
     # ---- monitors
     def options(self, name: str) -> dict[str, Any]:
@@ -121,8 +168,14 @@ class MonitorSession:
             window=self.cfg.window,
             asynchronous=self.cfg.asynchronous and self.online,
         )
+        recording = None
+        if kwargs.get("recording_dir") is not None and kwargs.get("env_features") is not None:
+            from .eval_recording import EvalRecording
+
+            recording = EvalRecording(self, wrapped, monitors)
         try:
-            ret = original_rollout(env=wrapped, policy=policy, seeds=seeds, **kwargs)
+            with recording.installed(original_rollout) if recording is not None else nullcontext():
+                ret = original_rollout(env=wrapped, policy=policy, seeds=seeds, **kwargs)
             wrapped.flush()  # the scores still computing belong to episodes lerobot's step limit cut off
         finally:
             wrapped._finalizer()  # give the policy back and stop the worker; lerobot closes the env itself
@@ -139,14 +192,17 @@ class MonitorSession:
                 seed=None if seeds is None else int(seeds[i]),
                 success=bool(success[i]),
             )
+            if recording is not None:
+                episode.dataset = recording.saved.get(i)
             if self.online:
                 episode.raw[monitor.name] = list(first["summary"]["raw_score_trace"])
             else:
-                recording = first["recording"]
-                recording.success, recording.seed = episode.success, episode.seed
-                episode.recording = recording
+                inputs = first["recording"]
+                inputs.success, inputs.seed = episode.success, episode.seed
+                episode.recording = inputs
+                scored = recording.raw.get(i) if recording is not None else None  # the dataset's columns
                 for name, m in monitors.items():
-                    episode.raw[name] = [float(u) for u in score_rollouts(m, [recording])[0]]
+                    episode.raw[name] = scored[name] if scored else [float(u) for u in score_rollouts(m, [inputs])[0]]
             self.episodes.append(episode)
         return ret
 
