@@ -15,6 +15,7 @@ from torch import nn
 
 from ..perturb.adapters import batch_size
 from ..perturb.policy_types import adapter_for, policy_type
+from ..scoring import REDUCTIONS, action_spread, check_option, check_position_dims, chunk_variance
 
 
 # per module: (what its state dict was when hashed, the hash); weak, so a freed module's entry goes with it
@@ -70,7 +71,15 @@ class Monitor(BaseEstimator, ABC):
     name: str = "monitor"
     #: settings that do not change the score distribution (ignored when a calibration is checked)
     calibration_exempt: tuple[str, ...] = ("seed", "mode")
+    #: whether every monitor of the class needs ``fit(reference)``; an instance whose parameters make it
+    #: need one (PFD and Sampling with ``reduce="normalized"``) sets its own, and :meth:`needs_reference`
+    #: answers for parameters before a monitor is built
     requires_reference: bool = False
+
+    @classmethod
+    def needs_reference(cls, params: dict[str, Any] | None = None) -> bool:
+        """Whether a monitor built with ``params`` (its ``__init__`` keywords) must be fitted on a reference set."""
+        return cls.requires_reference
 
     def __init__(self, policy: nn.Module):
         self.policy = policy
@@ -231,6 +240,57 @@ class Monitor(BaseEstimator, ABC):
         return f"{type(self).__name__}({type(self.policy).__name__}, {params})"
 
 
+class VarianceMonitor(Monitor):
+    """A monitor whose u_t is the variance of K chunks (PFD, Sampling), with the ``reduce`` option.
+
+    ``reduce`` says what the variance is averaged over
+    (`pfd_gym.scoring.chunk_variance`): ``"mean"`` (the paper: every horizon
+    step and action dim), ``"normalized"`` (each dim divided by the reference
+    set's action variance on it, learned by ``fit(reference)`` as
+    ``action_spread_``) or ``"position"`` (the dims ``position_dims`` only).
+    Only ``"normalized"`` needs a reference set.
+    """
+
+    def _set_reduce(self, reduce: str, position_dims) -> None:
+        self.reduce = check_option("reduce", reduce, REDUCTIONS)
+        self.position_dims = check_position_dims(position_dims)
+        if reduce == "normalized":
+            self.requires_reference = True
+
+    @classmethod
+    def needs_reference(cls, params: dict[str, Any] | None = None) -> bool:
+        return cls.requires_reference or (params or {}).get("reduce", "mean") == "normalized"
+
+    def fit(self, reference) -> "VarianceMonitor":
+        """With ``reduce="normalized"``, learn ``action_spread_``; otherwise there is nothing to learn.
+
+        The spread is the per-dimension variance of the executed chunks over
+        every inference and horizon step of the reference set
+        (`pfd_gym.scoring.action_spread`): the base policy's chunk on each
+        recorded batch and noise z0, as the `Recorder` computed it, in the
+        space the score is computed in.
+        """
+        if self.reduce != "normalized":
+            return self
+        self.policy.eval()
+        with torch.no_grad():
+            parts = [self.adapter.chunk(dict(b), z).double().cpu() for b, z in reference.batches()]
+        if not parts:
+            raise ValueError("the reference set holds no inference")
+        self.action_spread_ = action_spread(torch.cat([p.reshape(-1, p.shape[-1]) for p in parts]))
+        self._fitted_on_policy()
+        return self
+
+    def _check_ready(self) -> None:
+        # before the K passes run, and in the caller's thread rather than an asynchronous worker
+        if self.requires_reference:
+            self.check_is_fitted()
+
+    def variance_score(self, chunks: torch.Tensor) -> torch.Tensor:
+        """u_t (B,) of K chunks (K, B, H, d) under this monitor's ``reduce``."""
+        return chunk_variance(chunks.float(), self.reduce, getattr(self, "action_spread_", None), self.position_dims)
+
+
 def _jsonable(value):
     if isinstance(value, tuple | list):
         return [_jsonable(v) for v in value]
@@ -246,4 +306,4 @@ def _jsonable(value):
     return value
 
 
-__all__ = ["Monitor", "NotFittedError", "describe_policy", "weights_fingerprint"]
+__all__ = ["Monitor", "NotFittedError", "VarianceMonitor", "describe_policy", "weights_fingerprint"]

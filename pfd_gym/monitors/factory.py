@@ -93,7 +93,7 @@ def make_monitor(
 
     Example (``policy`` as for :class:`~pfd_gym.PFD`):
         >>> make_monitor("sampling", policy, num_variants=3)
-        Sampling(SmolVLAPolicy, mode='batched', num_samples=3, seed=0)
+        Sampling(SmolVLAPolicy, mode='batched', num_samples=3, position_dims=(0, 1, 2), reduce='mean', seed=0)
         >>> make_monitor("pfd", policy, sigma=0.2).settings()["sigma"]
         0.2
     """

@@ -8,14 +8,14 @@ from torch import nn
 from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed
 from ..perturb.policy_types import known_type
 from ..perturb.targets import resolve_targets
-from ..scoring import chunk_variance
-from .base import Monitor
+from ..scoring import POSITION_DIMS
+from .base import VarianceMonitor
 from .passes import Pass, repeat_noise, split_passes
 
 MODES = ("batched", "sequential")
 
 
-class PFD(Monitor):
+class PFD(VarianceMonitor):
     """K local variants of a policy by random low-rank weight perturbations.
 
     Variant 0 is the base policy; variants 1..K-1 add
@@ -45,6 +45,11 @@ class PFD(Monitor):
             from the policy type's layouts, e.g. 1 in ACT's sequence-first
             transformers, else 0).  Every call checks that the axis holds the
             pass's rows and raises otherwise.
+        reduce: what u_t averages (`pfd_gym.scoring.chunk_variance`):
+            ``"mean"`` (the paper), ``"normalized"`` (per action dim, by the
+            reference set's action variance; needs ``fit(reference)``) or
+            ``"position"`` (the dims ``position_dims`` only).
+        position_dims: the action dims ``reduce="position"`` keeps.
 
     Example (``policy``: a lerobot SmolVLA; ``batch``: its pre-processed
     observation of one env):
@@ -73,8 +78,11 @@ class PFD(Monitor):
         mode: str = "batched",
         batch_dim: int | None = None,
         exact_base: bool = True,
+        reduce: str = "mean",
+        position_dims=POSITION_DIMS,
     ):
         super().__init__(policy)
+        self._set_reduce(reduce, position_dims)
         if num_variants < 2:
             raise ValueError(f"num_variants must be >= 2 (variant 0 plus at least one perturbed), got {num_variants}")
         if rank < 1:
@@ -153,10 +161,11 @@ class PFD(Monitor):
         what `AsyncMonitor` does).  The synchronous :meth:`predict` calls the
         same two pieces one after the other, so both give the same u_t.
         """
+        self._check_ready()
         first, rest = self._split_variants(batch, noise)
 
         def score() -> torch.Tensor:
-            return chunk_variance(torch.cat([first, rest()]).float())
+            return self.variance_score(torch.cat([first, rest()]))
 
         return first[0], score
 

@@ -6,21 +6,22 @@ import torch
 from torch import nn
 
 from ..perturb.lowrank import episode_generator
-from ..scoring import chunk_variance
-from .base import Monitor
+from ..scoring import POSITION_DIMS
+from .base import VarianceMonitor
 from .passes import Pass, split_passes
 
 MODES = ("batched", "sequential")
 
 
-class Sampling(Monitor):
+class Sampling(VarianceMonitor):
     """u_t = the variance score of K chunks drawn with independent noise z_k.
 
     Sample 0 uses the policy's own z0 (drawn as the unmonitored policy would),
     so the executed chunk is the unmonitored one; samples 1..K-1 take their
     noise from a private generator seeded per episode, so that monitoring
     leaves the global random stream -- and every later action -- as it was.
-    Meaningless for a deterministic policy, which is refused.
+    Meaningless for a deterministic policy, which is refused.  ``reduce`` and
+    ``position_dims`` choose what u_t averages, as for :class:`~pfd_gym.PFD`.
 
     Example (``policy`` and ``batch`` as for :class:`~pfd_gym.PFD`):
         >>> sampling = Sampling(policy, num_samples=5, seed=0)
@@ -31,7 +32,8 @@ class Sampling(Monitor):
 
     name = "sampling"
 
-    def __init__(self, policy: nn.Module, num_samples: int = 5, seed: int = 0, mode: str = "batched"):
+    def __init__(self, policy: nn.Module, num_samples: int = 5, seed: int = 0, mode: str = "batched",
+                 reduce: str = "mean", position_dims=POSITION_DIMS):
         super().__init__(policy)
         if not self.adapter.stochastic:
             raise ValueError(
@@ -45,6 +47,7 @@ class Sampling(Monitor):
         self.num_samples = int(num_samples)
         self.seed = int(seed)
         self.mode = mode
+        self._set_reduce(reduce, position_dims)
         self._generators: list[torch.Generator] = []
 
     def _resize_entries(self, num_entries: int) -> None:
@@ -97,6 +100,7 @@ class Sampling(Monitor):
     @torch.no_grad()
     def predict_split(self, batch: dict, noise: torch.Tensor | None = None):
         """(sample 0's chunk, a callable that draws the other samples and returns u_t): see `PFD.predict_split`."""
+        self._check_ready()
         first, rest = self._split_samples(batch, noise)
 
         def score() -> torch.Tensor:
@@ -105,4 +109,4 @@ class Sampling(Monitor):
         return first[0], score
 
     def score(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
-        return chunk_variance(chunks.float())
+        return self.variance_score(chunks)
