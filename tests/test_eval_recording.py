@@ -73,6 +73,16 @@ def test_an_alarm_ended_sub_env_keeps_its_own_success_in_final_info():
     assert own["is_success"].tolist() == [False, False, True]  # not written into
 
 
+def test_terminate_on_alarm_with_record_reference_is_refused(capsys):
+    from lerobot_env_pfd_gym.options import parse_monitor_args
+
+    # a reference set is recorded with a recorder that scores nothing while the episodes run: no alarm could act
+    with pytest.raises(SystemExit) as exit_:
+        parse_monitor_args(["--type=pfd", "--threshold=0.1", "--terminate_on_alarm=true", "--record_reference=ref"])
+    assert exit_.value.code == 2
+    assert "terminate_on_alarm cannot act with --monitor.record_reference" in capsys.readouterr().err
+
+
 class _Collector:
     """What EvalRecording reads of the monitor wrapper: the last step's info, the first episodes' seeds."""
 

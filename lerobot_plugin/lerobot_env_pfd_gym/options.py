@@ -119,6 +119,13 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
     if cfg.calibration and cfg.threshold is not None:
         sys.stderr.write(f"{prog}: error: give --monitor.calibration=<file> or --monitor.threshold=<float>, not both\n")
         sys.exit(2)
+    if cfg.terminate_on_alarm and cfg.record_reference:
+        sys.stderr.write(
+            f"{prog}: error: --monitor.terminate_on_alarm cannot act with --monitor.record_reference: recording a "
+            "reference set runs the episodes with a recorder and scores them afterwards, so no alarm is known while "
+            "they run; record the reference set in a run without terminate_on_alarm\n"
+        )
+        sys.exit(2)
     if cfg.terminate_on_alarm and not cfg.calibration and cfg.threshold is None:
         sys.stderr.write(
             f"{prog}: error: --monitor.terminate_on_alarm needs --monitor.calibration=<file> "

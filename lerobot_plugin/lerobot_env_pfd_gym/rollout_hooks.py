@@ -39,6 +39,7 @@ import numpy as np
 from pfd_gym.data import columns as C
 from pfd_gym.scoring import RunningWindow
 
+from .eval_recording import DatasetFactory
 from .options import MonitorConfig
 from .session import MonitorSession, to_jsonable
 
@@ -330,20 +331,6 @@ def _rollout_modules():
     return mods
 
 
-class _DatasetFactory:
-    """Stands for ``LeRobotDataset`` inside ``build_rollout_context``: ``create`` gets the score features."""
-
-    def __init__(self, real, extra: dict):
-        self._real, self._extra = real, extra
-
-    def create(self, *args, features, **kwargs):
-        features.update(self._extra)  # the dict the engine and the strategy read, as lerobot adds intervention
-        return self._real.create(*args, features=features, **kwargs)
-
-    def __getattr__(self, name):
-        return getattr(self._real, name)
-
-
 def install_rollout_hooks(mcfg: MonitorConfig) -> RolloutMonitor:
     from lerobot.rollout import context as context_module
 
@@ -356,7 +343,7 @@ def install_rollout_hooks(mcfg: MonitorConfig) -> RolloutMonitor:
         def build_rollout_context(cfg, *args, _original=original_build, **kwargs):
             check_rollout_config(cfg)
             real = context_module.LeRobotDataset
-            context_module.LeRobotDataset = _DatasetFactory(real, monitor.extra_features())
+            context_module.LeRobotDataset = DatasetFactory(real, monitor.extra_features())
             try:
                 return _original(cfg, *args, **kwargs)
             finally:
