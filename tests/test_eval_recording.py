@@ -55,7 +55,7 @@ def lerobots_successes(info: dict, num_envs: int) -> list[bool]:
 
 
 def test_an_alarm_ended_sub_env_keeps_its_own_success_in_final_info():
-    from lerobot_env_pfd_gym.session import with_final_infos
+    from pfd_gym.wrapper.vector import with_final_infos
 
     step_info = {"is_success": np.array([False, True, False]), "_is_success": np.ones(3, bool),
                  "task": np.array(["a", "b", "c"]), "final_obs": np.full(3, None, dtype=object)}

@@ -230,6 +230,10 @@ def test_vector_terminate_on_alarm(tiny):
     first = records[1]
     assert first["terminated"].all() and first["pfd_terminated"].all()
     assert first["_final_obs"].all() and first["pfd_episode"][0]["first_alarm"] == 1
+    # final_info holds each alarmed sub-env's own last info, as the vector env's own ends do (an empty
+    # one reads as success for every sub-env in lerobot 0.6.1's rollout)
+    final = first["final_info"]
+    assert first["_final_info"].all() and final["pfd_alarm"].tolist() == [True, True] and final["_pfd_alarm"].all()
     # both sub-envs started new episodes right away (no inference in them yet: the
     # policy's action queue still holds the chunk of step 1)
     assert records[2]["pfd_inference"].tolist() == [0, 0] and not records[2]["pfd_alarm"].any()

@@ -33,28 +33,6 @@ class Episode:
     dataset: dict | None = None
 
 
-def with_final_infos(final_info: dict, step_info: dict, mask: np.ndarray, num_envs: int) -> dict:
-    """``final_info`` with the last-step infos of the sub-envs in ``mask`` (those the alarm ended), as a
-    SAME_STEP vector env fills it for the sub-envs it ends itself.  lerobot 0.6.1's rollout reads success
-    from ``final_info["is_success"]`` whenever ``final_info`` is there, and an empty one counts as success
-    for every sub-env (its default ``[False] * n`` is a list, so ``bool()`` of it is True)."""
-    out = dict(final_info)
-    for key, value in step_info.items():
-        if key.startswith("_") or key in ("final_obs", "final_info"):
-            continue
-        if not isinstance(value, np.ndarray) or value.shape[:1] != (num_envs,):
-            continue
-        have = out.get(key)
-        if have is None:
-            merged = np.array(value, copy=True)
-        else:
-            merged = np.array(have, copy=True)
-            merged[mask] = value[mask]
-        out[key] = merged
-        out[f"_{key}"] = np.asarray(out.get(f"_{key}", np.zeros(num_envs, dtype=bool)), dtype=bool) | mask
-    return out
-
-
 class EpisodeCollector(PFDMonitorVectorWrapper):
     """Keeps each sub-env's first episode (lerobot's rollout discards the rest), the last step's info
     and the monitor's episode number of each sub-env's first episode (for the recorded datasets)."""
@@ -75,12 +53,6 @@ class EpisodeCollector(PFDMonitorVectorWrapper):
         out = super().step(actions)
         self.last_info = out[4]
         return out
-
-    def _reset_after_alarm(self, obs, info, mask):
-        step_info = info
-        obs, info = super()._reset_after_alarm(obs, info, mask)
-        info["final_info"] = with_final_infos(info["final_info"], step_info, mask, self.num_envs)
-        return obs, info
 
     def _episode_ended(self, index, summary):
         if index not in self.first:

@@ -17,6 +17,29 @@ from ..scoring import RunningWindow
 from .tap import PolicyTap, build_runner, resolve_threshold
 
 
+def with_final_infos(final_info: dict, step_info: dict, mask: np.ndarray, num_envs: int) -> dict:
+    """``final_info`` with the last-step infos of the sub-envs in ``mask`` (those the alarm ended), as a
+    SAME_STEP vector env fills it for the sub-envs it ends itself; what the vector env put there for its
+    own ends stays.  Readers of ``final_info`` (lerobot 0.6.1's rollout reads success from
+    ``final_info["is_success"]``, and counts an empty one as success for every sub-env) then see the
+    alarm-ended episodes' own last infos."""
+    out = dict(final_info)
+    for key, value in step_info.items():
+        if key.startswith("_") or key in ("final_obs", "final_info"):
+            continue
+        if not isinstance(value, np.ndarray) or value.shape[:1] != (num_envs,):
+            continue
+        have = out.get(key)
+        if have is None:
+            merged = np.array(value, copy=True)
+        else:
+            merged = np.array(have, copy=True)
+            merged[mask] = value[mask]
+        out[key] = merged
+        out[f"_{key}"] = np.asarray(out.get(f"_{key}", np.zeros(num_envs, dtype=bool)), dtype=bool) | mask
+    return out
+
+
 class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
     """The vector form of :class:`PFDMonitorWrapper`.
 
@@ -238,7 +261,8 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         obs = self._merge(obs, new_obs, mask)
         info = dict(info)
         info["final_obs"], info["_final_obs"] = final_obs, final_mask
-        info["final_info"], info["_final_info"] = final_info, final_mask.copy()
+        info["final_info"] = with_final_infos(final_info, info, mask, self.num_envs)
+        info["_final_info"] = final_mask.copy()
         return obs, info
 
     @staticmethod
