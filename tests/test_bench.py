@@ -515,3 +515,84 @@ def test_worker_processes_exit_when_the_benchmark_process_is_killed(tmp_path):
                 alive.discard(pid)
         time.sleep(0.2)
     assert not alive, f"workers {sorted(alive)} still running after their parent was killed"
+
+
+def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_tables(mini, tmp_path):
+    """Issue 13, points 3-4: a config that adds the ablations to a finished run records nothing again."""
+    from pfd_gym.evaluation import calibrate_and_evaluate
+
+    config, root, results = mini
+    copy = tmp_path / "copy"
+    shutil.copytree(root, copy)
+    ablated = config.replace(aggregate_ablation=["padded_mean", "mean", "max"],
+                             reduce_ablation=["mean", "normalized", "position"], figures=False)
+    out = run_benchmark(ablated, copy, workers=1, progress=False)
+    computed = out["_computed"]
+    assert "record" not in computed  # the same recordings
+    # new raw scores only for the new reductions of PFD and Sampling; the aggregations reuse the stored ones
+    assert {rel.split("/")[2].rsplit("_", 1)[0] for rel in computed["score"]} == {"pfd", "sampling"}
+    assert len(computed["fit"]) == 2  # the action spread of PFD and of Sampling for "normalized"
+    assert _numbers(out) == _numbers(results)  # the main tables are those of the run without ablations
+
+    run = out["policies"][KEY]
+    shifted = ["pos", "env", "obj"]
+    agg = run["aggregate_ablation"]
+    assert set(agg) == {"padded_mean", "mean", "max"}
+    for name, entry in run["methods"].items():  # the main aggregation's entry is the main table
+        got = agg["padded_mean"]["methods"][name]
+        assert got["pvalue_vs_main"] is None and set(got["metrics"]) == set(shifted)
+        for shift in shifted:
+            assert _json(got["metrics"][shift]) == _json(entry["metrics"][shift])
+    bench = _bench(ablated, copy)
+    member_run = bench.runs[0]
+    for name, entry in run["methods"].items():  # every other aggregation: the same path on the stored raw scores
+        cal = bench.raw_scores(member_run, entry["spec"], "calibration")
+        for shift in shifted:
+            members = member_run.sets[shift]
+            expected = calibrate_and_evaluate(cal, bench.raw_scores(member_run, entry["spec"], shift),
+                                              [not m.success for m in members], alpha=config.alpha,
+                                              window=config.window, groups=[m.shard.task for m in members],
+                                              aggregate="max")
+            got = agg["max"]["methods"][name]["metrics"][shift]
+            for key in ("auroc", "matched_auroc", "threshold", "matched_balanced_accuracy"):
+                assert got[key] == pytest.approx(expected[key], nan_ok=True), (name, shift, key)
+            assert len(got["matched_auroc_ci"]) == 2
+        assert set(agg["max"]["methods"][name]["pvalue_vs_main"]) == set(shifted)
+    assert set(agg["max"]["controls"]) == {"length", "null"}
+    for name in ("length", "null"):
+        assert _json(agg["padded_mean"]["controls"][name]["metrics"]) == \
+            _json({s: run["controls"][name]["metrics"][s] for s in shifted})
+
+    red = run["reduce_ablation"]
+    assert set(red) == {"mean", "normalized", "position"} and set(red["mean"]) == {"pfd", "sampling"}
+    main_spec = run["methods"]["pfd"]["spec"]
+    assert "reduce" not in main_spec and red["mean"]["pfd"]["spec"] == main_spec  # the default names no new files
+    assert red["mean"]["pfd"]["pvalue_vs_main"] is None
+    assert _json(red["mean"]["pfd"]["metrics"]) == _json({s: run["methods"]["pfd"]["metrics"][s] for s in shifted})
+    for reduce in ("normalized", "position"):
+        spec = red[reduce]["pfd"]["spec"]
+        assert spec == {**main_spec, "reduce": reduce}
+        assert set(red[reduce]["pfd"]["pvalue_vs_main"]) == set(shifted)
+        raw = bench.raw_scores(member_run, spec, "pos")
+        assert all(np.isfinite(u).all() for u in raw)
+
+
+def _json(value) -> str:
+    return json.dumps(value, sort_keys=True)
+
+
+def test_score_options_of_a_config_are_checked_and_reach_the_cli():
+    from pfd_gym.bench import cli
+
+    for changes, message in [
+        ({"aggregate": "median"}, "aggregate must be one of 'padded_mean', 'mean', 'max'; got 'median'"),
+        ({"aggregate_ablation": ["mean", "sum"]}, "aggregate must be one of .*; got 'sum'"),
+        ({"reduce_ablation": ["l2"]}, "reduce must be one of 'mean', 'normalized', 'position'; got 'l2'"),
+        ({"monitor_options": {"pfd": {"reduce": "dims"}}}, r"monitor_options\['pfd'\]\['reduce'\] must be one of"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            MINI.replace(**changes).validate()
+    config = cli.config_from_args(cli.build_parser().parse_args(
+        ["--aggregate", "max", "--aggregate-ablation", "padded_mean,max", "--reduce-ablation", "none"]))
+    assert (config.aggregate, config.aggregate_ablation, config.reduce_ablation) == ("max", ["padded_mean", "max"], [])
+    assert QUICK.aggregate == "padded_mean" and QUICK.aggregate_ablation == [] and QUICK.reduce_ablation == []

@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from ..envs import SHIFTS
+from ..scoring import AGGREGATES, REDUCTIONS
 from .config import METHODS, PRESETS
 
 DEFAULT_HOME = Path(os.environ.get("PFD_GYM_BENCH", Path.home() / ".cache" / "pfd_gym" / "bench"))
@@ -35,6 +36,10 @@ def _csv(text: str) -> list[str]:
 
 def _ints(text: str) -> list[int]:
     return [int(t) for t in _csv(text)] if text.strip().lower() not in ("", "none") else []
+
+
+def _names(text: str) -> list[str]:
+    return _csv(text) if text.strip().lower() not in ("", "none") else []
 
 
 def _strengths(text: str) -> dict[str, float]:
@@ -94,6 +99,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sigma-sensitivity", action=argparse.BooleanOptionalAction, default=None,
                    help="also report PFD's AUROC on the shifted sets for every sigma of the grid (never used to choose)")
     p.add_argument("--k-ablation", type=_ints, help="e.g. 2,3,4,5 ('none' for no ablation)")
+    p.add_argument("--aggregate", choices=AGGREGATES,
+                   help="how U_t is made from u_t over the window (default padded_mean, the paper's)")
+    p.add_argument("--aggregate-ablation", type=_names,
+                   help=f"also evaluate every method under these aggregations from the stored scores, e.g. "
+                        f"{','.join(AGGREGATES)} ('none' for no ablation)")
+    p.add_argument("--reduce-ablation", type=_names,
+                   help=f"also re-score PFD and Sampling with these reductions, e.g. {','.join(REDUCTIONS)} "
+                        f"('none' for no ablation)")
     p.add_argument("--monitor-seed", type=int)
     p.add_argument("--label-rule", choices=("env", "seed_parity"),
                    help="seed_parity: fake labels for untrained policies (protocol tests only)")
@@ -118,6 +131,7 @@ _FIELDS = {
     "max_episode_steps": "max_episode_steps", "num_variants": "num_variants", "alpha": "alpha", "sigma": "sigma", "sigma_grid": "sigma_grid",
     "sigma_sweep": "sigma_sweep_policies", "sigma_sensitivity": "sigma_sensitivity", "k_ablation": "k_ablation", "monitor_seed": "monitor_seed",
     "label_rule": "label_rule", "fixed_length": "fixed_length",
+    "aggregate": "aggregate", "aggregate_ablation": "aggregate_ablation", "reduce_ablation": "reduce_ablation",
 }
 
 

@@ -26,12 +26,15 @@ from typing import Any
 from ..calibration import min_calibration_rollouts
 from ..envs import SHIFTS
 from ..perturb.policy_types import DEFAULT_SIGMA_GRID, POLICY_TYPES
+from ..scoring import AGGREGATES, REDUCTIONS, check_option
 from ..seeds import BENCH_EVAL_SEED_BASE, BENCH_ID_SEED_BASE, SEEDS_PER_TASK
 
 #: the shifted evaluation sets, averaged in the main table (every shift of the env but ``none``)
 SHIFTED = tuple(s for s in SHIFTS if s != "none")
 METHODS = ("pfd", "sampling", "ace", "pca_kmeans", "rnd")
 METHOD_LABELS = {"pfd": "PFD", "sampling": "Sampling", "ace": "ACE", "pca_kmeans": "PCA-KMeans", "rnd": "RND"}
+#: the methods whose u_t is a variance of K chunks, which ``reduce`` applies to (`pfd_gym.monitors.base.VarianceMonitor`)
+VARIANCE_METHODS = ("pfd", "sampling")
 LABEL_RULES = ("env", "seed_parity")
 
 
@@ -56,6 +59,16 @@ class BenchConfig:
     ``label_rule="seed_parity"`` labels episodes by the parity of their seed
     instead of the env's ``is_success``: only for exercising the protocol
     with untrained policies; its numbers mean nothing.
+
+    Score options (docs/method.md, "Options beyond the paper"): ``aggregate``
+    makes U_t from every method's raw u_t (and the controls'); PFD's and
+    Sampling's ``reduce`` is a monitor option (``monitor_options={"pfd":
+    {"reduce": "normalized"}}``).  ``aggregate_ablation`` re-evaluates every
+    method and both controls under other aggregations from the same stored
+    raw scores (no policy runs); ``reduce_ablation`` re-scores PFD and
+    Sampling with other reductions on the same recordings.  Both report the
+    shifted sets only, as the K ablation does, and leave the main tables as
+    they are, so a config that adds them to another reuses all of its files.
     """
 
     name: str = "custom"
@@ -78,6 +91,9 @@ class BenchConfig:
     num_variants: int = 5  # K of every method
     rank: int = 64
     window: int = 5
+    aggregate: str = "padded_mean"  # how U_t is made from u_t (pfd_gym.scoring.AGGREGATES); the paper's by default
+    aggregate_ablation: list[str] = field(default_factory=list)  # e.g. ["padded_mean", "mean", "max"]
+    reduce_ablation: list[str] = field(default_factory=list)  # PFD / Sampling, e.g. ["mean", "normalized", "position"]
     alpha: float = 0.05
     sigma: Any = "auto"  # "auto" (argmax of the in-distribution sweep), "preset" (the policy type's), a float, or {policy: ...}
     sigma_grid: dict[str, list[float]] | list[float] | None = None  # by policy type, or one for all; None: the policy type's (perturb.policy_types)
@@ -117,6 +133,13 @@ class BenchConfig:
             raise ValueError(f"at most {SEEDS_PER_TASK} seeds per task and set")
         if any(k < 2 for k in self.k_ablation):
             raise ValueError("every K of the ablation must be >= 2")
+        for value in [self.aggregate, *self.aggregate_ablation]:
+            check_option("aggregate", value, AGGREGATES)
+        for value in self.reduce_ablation:
+            check_option("reduce", value, REDUCTIONS)
+        for method in VARIANCE_METHODS:
+            if "reduce" in self.monitor_options.get(method, {}):
+                check_option(f"monitor_options[{method!r}]['reduce']", self.monitor_options[method]["reduce"], REDUCTIONS)
         if num_tasks is not None:
             need = min_calibration_rollouts(self.alpha)
             if self.cal_per_task * num_tasks < need:
@@ -193,8 +216,10 @@ QUICK = BenchConfig(
 #: the conformal rank k = 51 is below N, as the paper's N = 50, k = 49) and 100
 #: evaluation seeds per shift (400 per shift; the paper has 500 per suite);
 #: sigma at each policy type's preset. The choice of sigma and the ablations
-#: (K, targets, aggregation) are separate runs on the same recordings: a config
-#: with the same sets and ``eval_per_task`` <= 100 reuses every shard of this one.
+#: (K, targets, aggregation, reduction) are separate runs on the same recordings: a config
+#: with the same sets and ``eval_per_task`` <= 100 reuses every shard of this one, e.g.
+#: ``FULL.replace(aggregate_ablation=list(AGGREGATES), reduce_ablation=list(REDUCTIONS))``
+#: in the same output directory adds those two ablations and keeps the main tables.
 FULL = BenchConfig(
     name="full",
     policies=["smolvla_{suite}", "act_{suite}"],

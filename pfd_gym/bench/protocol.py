@@ -121,10 +121,15 @@ class Bench:
         return [s for s in self.config.shifts if s in run.sets]
 
     # ------------------------------------------------------------------ 3.-5. monitors
-    def spec(self, run: PolicyRun, method: str, k: int | None = None, sigma: float | None = None) -> dict:
+    def spec(self, run: PolicyRun, method: str, k: int | None = None, sigma: float | None = None,
+             reduce: str | None = None) -> dict:
         cfg = self.config
         k = cfg.num_variants if k is None else k
         extra = dict(cfg.monitor_options.get(method, {}))
+        if reduce is not None:
+            extra["reduce"] = reduce
+        if extra.get("reduce") == "mean":  # the default: the spec (and the files named by it) of a run without it
+            del extra["reduce"]
         if method == "pfd":
             return {"method": "pfd", "sigma": float(sigma), "num_variants": k, "rank": cfg.rank,
                     "seed": cfg.monitor_seed, **extra}
@@ -147,7 +152,7 @@ class Bench:
     def needs_fit(self, spec: dict) -> bool:
         from ..monitors import MONITORS
 
-        return MONITORS[spec["method"]].requires_reference
+        return MONITORS[spec["method"]].needs_reference({k: v for k, v in spec.items() if k != "method"})
 
     def score_jobs(self, run: PolicyRun, spec: dict, set_names: list[str]) -> list[Job]:
         """One job per recording shard of the named sets: every rollout of it outside the reference set."""
@@ -185,10 +190,15 @@ class Bench:
                 lookup[job.params["shard"], int(seed)] = trace
         return [np.asarray(lookup[m.shard.rel, m.seed], dtype=float) for m in run.sets[set_name]]
 
-    def metrics(self, run: PolicyRun, spec: dict, shifts: list[str], intervals: bool = False) -> dict[str, dict]:
-        """The metrics of ``spec`` per shift; with ``intervals``, also their bootstrap intervals (main table only)."""
+    def metrics(self, run: PolicyRun, spec: dict, shifts: list[str], intervals: bool = False,
+                aggregate: str | None = None) -> dict[str, dict]:
+        """The metrics of ``spec`` per shift; with ``intervals``, also their bootstrap intervals.
+
+        ``aggregate`` (default: the config's) makes U_t from the stored raw scores.
+        """
         from ..evaluation import calibrate_and_evaluate
 
+        aggregate = aggregate or self.config.aggregate
         cal = self.raw_scores(run, spec, "calibration")
         out = {}
         for shift in shifts:
@@ -197,17 +207,17 @@ class Bench:
             failed = [not m.success for m in members]
             groups = [m.shard.task for m in members]
             out[shift] = calibrate_and_evaluate(cal, raw, failed, alpha=self.config.alpha, window=self.config.window,
-                                                groups=groups)
+                                                groups=groups, aggregate=aggregate)
             if intervals:
-                out[shift].update(self.intervals(raw, failed, groups))
+                out[shift].update(self.intervals(raw, failed, groups, aggregate))
         return out
 
-    def intervals(self, raw: list, failed: list[bool], groups: list[str]) -> dict:
+    def intervals(self, raw: list, failed: list[bool], groups: list[str], aggregate: str | None = None) -> dict:
         """95% bootstrap intervals of the AUROC and the matched AUROC (rollouts resampled within class and task)."""
         from ..evaluation import max_scores, windowed
         from ..metrics import auroc, bootstrap_ci, matched_auroc
 
-        U = windowed(raw, self.config.window)
+        U = windowed(raw, self.config.window, aggregate or self.config.aggregate)
         n = self.config.n_boot
         _, a_lo, a_hi = bootstrap_ci(auroc, max_scores(U), failed, n_boot=n, seed=0)
         _, m_lo, m_hi = bootstrap_ci(lambda u, f, g: matched_auroc(u, f, g, window=None), U, failed, groups,
@@ -223,11 +233,11 @@ class Bench:
         for shift in [s for s in shifts if s != "none"]:
             members = run.sets[shift]
             failed, groups = [not m.success for m in members], [m.shard.task for m in members]
-            ours = windowed(self.raw_scores(run, main["pfd"], shift), self.config.window)
+            ours = windowed(self.raw_scores(run, main["pfd"], shift), self.config.window, self.config.aggregate)
             for name, spec in main.items():
                 if name == "pfd":
                     continue
-                theirs = windowed(self.raw_scores(run, spec, shift), self.config.window)
+                theirs = windowed(self.raw_scores(run, spec, shift), self.config.window, self.config.aggregate)
                 out.setdefault(name, {})[shift] = paired_bootstrap_pvalue(
                     lambda u, f, g: matched_auroc(u, f, g, window=None), ours, theirs, failed, groups,
                     n_boot=self.config.n_boot, seed=0)
@@ -241,13 +251,15 @@ class Bench:
         if not held:
             return None
         return heldout_false_alarm_rate(self.raw_scores(run, spec, "calibration"), held,
-                                        alpha=self.config.alpha, window=self.config.window)
+                                        alpha=self.config.alpha, window=self.config.window,
+                                        aggregate=self.config.aggregate)
 
-    def controls(self, run: PolicyRun, spec: dict, shifts: list[str]) -> dict[str, dict[str, dict]]:
+    def controls(self, run: PolicyRun, spec: dict, shifts: list[str],
+                 aggregate: str | None = None) -> dict[str, dict[str, dict]]:
         """The `length` and `null` rows (docs/method.md item 10) on the rollouts of ``spec``, same path.
 
         ``null`` is the mean over ``config.null_draws`` draws of an i.i.d. score, with the 2.5 / 97.5
-        percentiles of its AUROC and matched AUROC across draws.
+        percentiles of its AUROC and matched AUROC across draws; ``aggregate`` as in :meth:`metrics`.
         """
         from ..controls import evaluate_with_controls
 
@@ -258,6 +270,7 @@ class Bench:
             rows = evaluate_with_controls(
                 cal, self.raw_scores(run, spec, shift), [not m.success for m in members],
                 groups=[m.shard.task for m in members], alpha=self.config.alpha, window=self.config.window,
+                aggregate=aggregate or self.config.aggregate,
                 draws=self.config.null_draws, seed=0,
             )
             out["length"][shift] = rows["length"]
@@ -295,7 +308,7 @@ class Bench:
                 cal = self.raw_scores(run, spec, "calibration")
                 raw = [r[:n] for r, n in zip(self.raw_scores(run, spec, "none"), lengths)]
                 info["sweep"][repr(float(sigma))] = calibrate_and_evaluate(
-                    cal, raw, failed, alpha=cfg.alpha, window=cfg.window)
+                    cal, raw, failed, alpha=cfg.alpha, window=cfg.window, aggregate=cfg.aggregate)
         if setting == "preset":
             return float(preset), {**info, "chosen": float(preset), "rule": f"the {run.type} preset"}
         if setting != "auto":
@@ -383,11 +396,83 @@ class Bench:
                 repr(float(s)): {sh: v["auroc"] for sh, v in self.metrics(run, spec, shifted).items()}
                 for s, spec in zip(grid, specs)
             }
+        if cfg.aggregate_ablation and "pfd" in main:
+            result["aggregate_ablation"] = self.aggregate_ablation(run, main, shifted)
+        if cfg.reduce_ablation:
+            result["reduce_ablation"] = self.reduce_ablation(run, main, sigma, shifted)
         if cfg.fixed_length and "pfd" in main:
             result["after_success"] = self.after_success(run, main["pfd"], shifts)
         if "pfd" in main:  # the figure's data, kept in the results with or without the figure
             result["curves"] = self.curves(run, main["pfd"], shifts)
         return result
+
+    def aggregate_ablation(self, run: PolicyRun, main: dict[str, dict], shifts: list[str]) -> dict[str, dict]:
+        """Every main method and both controls under each aggregation of ``config.aggregate_ablation``.
+
+        U_t is made from the raw scores the main table stored, so no policy
+        runs.  Per aggregation: ``methods`` and ``controls`` as in the main
+        results (metrics per shift with intervals, their average), and
+        ``pvalue_vs_main`` per method and shift: the paired bootstrap p-value
+        of "its matched AUROC under this aggregation > under ``config.aggregate``".
+        """
+        from .report import average
+
+        out: dict[str, dict] = {}
+        for aggregate in self.config.aggregate_ablation:
+            methods = {}
+            for name, spec in main.items():
+                metrics = self.metrics(run, spec, shifts, intervals=True, aggregate=aggregate)
+                methods[name] = {"spec": spec, "metrics": metrics, "average": average(metrics, shifts),
+                                 "pvalue_vs_main": self.matched_pvalues(run, (spec, aggregate),
+                                                                        (spec, self.config.aggregate), shifts)}
+            controls = {name: {"metrics": per_shift, "average": average(per_shift, shifts)}
+                        for name, per_shift in self.controls(run, main["pfd"], shifts, aggregate).items()}
+            out[aggregate] = {"methods": methods, "controls": controls}
+        return out
+
+    def reduce_ablation(self, run: PolicyRun, main: dict[str, dict], sigma: float, shifts: list[str]) -> dict[str, dict]:
+        """PFD and Sampling re-scored with each ``reduce`` of ``config.reduce_ablation`` on the same recordings.
+
+        Per reduction and method: its spec, metrics per shift with intervals
+        (at ``config.aggregate``), their average and ``pvalue_vs_main``
+        against the main table's spec of that method.  ``"normalized"`` fits
+        the action spread on the reference set first.
+        """
+        from .config import VARIANCE_METHODS
+        from .report import average
+
+        names = [m for m in VARIANCE_METHODS if m in main]
+        specs = {(m, r): self.spec(run, m, sigma=sigma, reduce=r) for r in self.config.reduce_ablation for m in names}
+        self.ensure_scores(run, [s for s in specs.values() if s not in main.values()], ["calibration", *shifts],
+                           f"reduce ablation {run.name}")
+        out: dict[str, dict] = {}
+        for (name, reduce), spec in specs.items():
+            metrics = self.metrics(run, spec, shifts, intervals=True)
+            out.setdefault(reduce, {})[name] = {
+                "spec": spec, "metrics": metrics, "average": average(metrics, shifts),
+                "pvalue_vs_main": self.matched_pvalues(run, (spec, None), (main[name], None), shifts)}
+        return out
+
+    def matched_pvalues(self, run: PolicyRun, a: tuple[dict, str | None], b: tuple[dict, str | None],
+                        shifts: list[str]) -> dict[str, float] | None:
+        """Per shift, the paired bootstrap p-value of "A's matched AUROC > B's"; A, B = (spec, aggregate or None).
+
+        None when A is B (an ablation's entry for the main setting).
+        """
+        from ..evaluation import windowed
+        from ..metrics import matched_auroc, paired_bootstrap_pvalue
+
+        if a[0] == b[0] and (a[1] or self.config.aggregate) == (b[1] or self.config.aggregate):
+            return None  # the main setting itself
+        out = {}
+        for shift in shifts:
+            members = run.sets[shift]
+            failed, groups = [not m.success for m in members], [m.shard.task for m in members]
+            ours, theirs = (windowed(self.raw_scores(run, spec, shift), self.config.window, agg or self.config.aggregate)
+                            for spec, agg in (a, b))
+            out[shift] = paired_bootstrap_pvalue(lambda u, f, g: matched_auroc(u, f, g, window=None), ours, theirs,
+                                                 failed, groups, n_boot=self.config.n_boot, seed=0)
+        return out
 
     def after_success(self, run: PolicyRun, spec: dict, shifts: list[str]) -> dict[str, dict]:
         """Fixed-length episodes: what the policy does after its first success, and the scores then.
@@ -403,7 +488,7 @@ class Bench:
         out = {}
         for shift in shifts:
             members = run.sets[shift]
-            traces = windowed(self.raw_scores(run, spec, shift), self.config.window)
+            traces = windowed(self.raw_scores(run, spec, shift), self.config.window, self.config.aggregate)
             kept, final, before, after, failures = [], [], [], [], []
             for m, U in zip(members, traces):
                 record = m.shard.summary.get(m.seed, {})
@@ -430,10 +515,11 @@ class Bench:
         cal = self.raw_scores(run, spec, "calibration")
         from ..calibration import conformal_threshold
 
-        threshold = conformal_threshold(max_scores(windowed(cal, self.config.window)), self.config.alpha)
+        threshold = conformal_threshold(max_scores(windowed(cal, self.config.window, self.config.aggregate)),
+                                        self.config.alpha)
         candidates: dict[str, list] = {}
         for shift in [s for s in shifts if s != "none"] or shifts:
-            traces = windowed(self.raw_scores(run, spec, shift), self.config.window)
+            traces = windowed(self.raw_scores(run, spec, shift), self.config.window, self.config.aggregate)
             fails = [(m, t) for m, t in zip(run.sets[shift], traces) if not m.success and len(t)]
             flagged = [(m, t) for m, t in fails if first_alarm(t, threshold) is not None]
             candidates[shift] = flagged + [x for x in fails if x not in flagged]
