@@ -16,6 +16,7 @@ from a config written here, nothing downloaded).
     python benchmarks/bench_overhead.py --only tiny
     python benchmarks/bench_overhead.py --memory-only   # the memory columns, no timing
     python benchmarks/bench_overhead.py --critical-path --only full --ks 5   # sync against async
+    python benchmarks/bench_overhead.py --sharable --ks 2,5,8   # how much the perturbed variants could reuse
 
 Ratios are measured in one run, interleaved, median of ``--repeats`` calls.
 
@@ -160,6 +161,80 @@ def bench(kind: str, repeats: int, tmp: str) -> list[str]:
     return rows
 
 
+def sharable(kind: str, ks: list[int], repeats: int, tmp: str) -> list[str]:
+    """How much of a default monitored inference is computation identical in all K-1 perturbed variants.
+
+    With the preset targets (the MLP ``down_proj`` of text layers 1..) the
+    perturbed pass's VLM text layer 0 is the base pass's, and so is layer 1 up
+    to its ``down_proj`` (its K/V cache included); in the first denoising step
+    every variant starts from the same noise, so the action expert's layers 0
+    and 1 see identical inputs too (their K/V come from the shared cache).
+    Timed inside the default ``PFD.predict`` (variant 0's pass, then the
+    perturbed pass) by forward pre-hooks on each layer's ``input_layernorm``:
+    layers 0-1 span from layer 0's call to layer 2's (the VLM layers run only
+    in the prefix, the expert's once per denoising step).  The perturbed
+    pass's share is an upper bound on what reusing variant 0's results could
+    save, since the sharing itself (repeating the shared tensors, adding layer
+    1's low-rank path) is not subtracted; the same layers in variant 0's pass
+    (batch B) are what computing them once inside the perturbed pass would
+    still cost.
+    """
+    policy, batch, noise = build(kind, tmp)
+    vlm = policy.model.vlm_with_expert
+    text, expert = vlm.get_vlm_model().text_model, vlm.lm_expert
+    shared = 2  # layers 0 and 1: with the preset, the first perturbed module is layer 1's down_proj
+    stamps: list[tuple[str, int, float]] = []
+
+    def stamp(where, index):
+        def hook(module, args):
+            stamps.append((where, index, time.perf_counter()))
+        return hook
+
+    handles = []
+    for where, layers in (("text", text.layers), ("expert", expert.layers)):
+        for i, layer in enumerate(layers[: shared + 1]):
+            handles.append(layer.input_layernorm.register_forward_pre_hook(stamp(where, i)))
+    rows = []
+    try:
+        for k in ks:
+            monitor = PFD(policy, sigma=0.1, num_variants=k)
+            monitor.reset()
+            monitor.predict(dict(batch), noise=noise)  # warm-up
+            first = min(int(n.split(".layers.")[1].split(".")[0]) for n in monitor.target_names)
+            if first != shared - 1:
+                raise RuntimeError(f"the preset's first perturbed layer is {first}, not {shared - 1}")
+            per = {"total": [], "base": [], "text": [], "expert": [], "text0": [], "expert0": []}
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                policy.predict_action_chunk(dict(batch), noise=noise)
+                per["base"].append(time.perf_counter() - t0)
+                stamps.clear()
+                t0 = time.perf_counter()
+                monitor.predict(dict(batch), noise=noise)
+                per["total"].append(time.perf_counter() - t0)
+                # the base pass (variant 0, batch 1) runs first, then the perturbed pass (batch K-1)
+                second = [i for i, s in enumerate(stamps) if s[:2] == ("text", 0)][1]
+                for suffix, part in (("0", stamps[:second]), ("", stamps[second:])):
+                    for where in ("text", "expert"):
+                        # layers 0 and 1 of the prefix (the expert's: of its first denoising step)
+                        mine = [s for s in part if s[0] == where]
+                        start = next(s[2] for s in mine if s[1] == 0)
+                        end = next(s[2] for s in mine if s[1] == shared and s[2] > start)
+                        per[where + suffix].append(end - start)
+            med = {n: statistics.median(v) for n, v in per.items()}
+            total = med["total"]
+            pct = {n: f"{100 * med[n] / total:.1f}%" for n in ("text", "expert", "text0", "expert0")}
+            rows.append(
+                f"| {kind} | {k} | {total / med['base']:.2f}x | {pct['text']} | {pct['expert']} "
+                f"| {100 * (med['text'] + med['expert']) / total:.1f}% | {pct['text0']} | {pct['expert0']} |"
+            )
+            print(rows[-1], flush=True)
+    finally:
+        for h in handles:
+            h.remove()
+    return rows
+
+
 def control_loop(call, inferences: int, period: float) -> dict:
     """One episode: ``inferences`` times (observation -> chunk, then ``period`` s of executing it)."""
     latency, pending = [], []
@@ -264,6 +339,9 @@ def main() -> None:
                         help="async settings to time, comma-separated: async (the defaults: max_pending=1, the "
                              "worker pauses while the caller computes), async-nice19 (no pausing, worker at nice 19), "
                              "async-free (no pausing, same priority), async-wait (max_pending=0)")
+    parser.add_argument("--sharable", action="store_true",
+                        help="the share of a monitored inference identical in all perturbed variants (upper bound "
+                             "on reusing it; see sharable())")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -280,6 +358,15 @@ def main() -> None:
                 repeats = args.repeats or (5 if kind == "tiny" else 2)
                 critical_path(kind, ks, repeats, args.inferences, args.period, args.fps, tmp,
                               [v.strip() for v in args.variants.split(",") if v.strip()], args.device)
+        return
+    if args.sharable:
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+        print("| model | K | monitored / unmonitored | text layers 0-1, perturbed pass | expert layers 0-1, first "
+              "step, perturbed pass | sharable, of the monitored inference | text layers 0-1, variant 0's pass "
+              "| expert layers 0-1, variant 0's pass |\n|---|---|---|---|---|---|---|---|", flush=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            for kind in kinds:
+                sharable(kind, _ks(args.ks), args.repeats or (10 if kind == "tiny" else 3), tmp)
         return
     if args.memory_only:
         print("| model | K | params MiB | held MiB (allocator) | factors MiB | held / params |\n|---|---|---|---|---|---|")
