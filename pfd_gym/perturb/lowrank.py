@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .threads import in_thread
+from .variants import base_only, forward_hooks, variants_hook
 
 
 def episode_generator(seed: int, episode: int) -> torch.Generator:
@@ -93,12 +93,6 @@ class LowRankFactors:
         return out.reshape(V, E, N, -1)
 
 
-def _split(t: torch.Tensor, batch_dim: int, groups: tuple[int, ...]) -> tuple[torch.Tensor, torch.Size]:
-    """Move the batch axis first and split it (variant-major) into ``groups``; flatten the rest."""
-    moved = t.movedim(batch_dim, 0)
-    return moved.reshape(*groups, -1, moved.shape[-1]), moved.shape
-
-
 def _entries(factors: LowRankFactors, rows: int, name: str) -> int:
     E = factors.num_entries
     if E != 1 and rows % E:
@@ -112,37 +106,14 @@ def _entries(factors: LowRankFactors, rows: int, name: str) -> int:
 def _variants_hook(factors: LowRankFactors, variants: range, batch_dim: int, name: str, rows: int | None):
     """Hook for the variants in ``variants`` riding along the batch axis, variant-major.
 
-    Group g of the batch axis is variant ``variants[g]``; variant 0 gets no
-    path, variant k >= 1 gets factors k-1.  ``rows`` is the number of rows the
-    pass puts on the batch axis (variants x batch entries); a layer whose input
-    has another size there lays out its batch elsewhere, and splitting it into
-    variants would perturb the wrong rows, so it is refused.
+    Variant 0 gets no path, variant k >= 1 gets factors k-1; the batch axis
+    is checked and split by `pfd_gym.perturb.variants.variants_hook`.
     """
-    groups = len(variants)
-    skip = 1 if variants.start == 0 else 0  # variant 0 rides along unperturbed
-    first = variants.start + skip - 1
 
-    def hook(module, args, output):
-        shape = tuple(args[0].shape)
-        size = shape[batch_dim] if -len(shape) <= batch_dim < len(shape) else None
-        expected = rows if rows is not None else size
-        if size is None or size != expected or size % groups:
-            fits = [d for d, n in enumerate(shape[:-1]) if n == expected]
-            hint = f"; axis {fits[0]} has that size: pass batch_dim={fits[0]}" if len(fits) == 1 else ""
-            raise RuntimeError(
-                f"PFD target {name!r}: its input has shape {shape}, but this pass carries {expected} rows "
-                f"({groups} variant(s) x the batch) and axis {batch_dim}, taken as the batch axis, does not hold "
-                f"them{hint}. The layer lays out its batch on another axis (ACT's transformer is sequence-first) "
-                f"or runs before the point where variants split; pass batch_dim=... or other targets"
-            )
-        E = _entries(factors, size // groups, name)
-        x, _ = _split(args[0], batch_dim, (groups, E))
-        out, moved_shape = _split(output, batch_dim, (groups, E))
-        delta = factors.delta(x[skip:], slice(first, first + groups - skip)).to(out.dtype)
-        out = torch.cat([out[:skip], out[skip:] + delta], dim=0) if skip else out + delta
-        return out.reshape(moved_shape).movedim(0, batch_dim)
+    def term(x, out, perturbed: range):
+        return factors.delta(x, slice(perturbed.start - 1, perturbed.stop - 1))
 
-    return hook
+    return variants_hook(term, variants, batch_dim, name, rows, lambda n: _entries(factors, n, name))
 
 
 @contextmanager
@@ -167,15 +138,10 @@ def perturbed(
     same modules (the asynchronous monitor's next unperturbed pass) is not
     perturbed.
     """
-    modules = dict(model.named_modules())
-    handles = []
-    try:
-        if not (len(variants) == 1 and variants.start == 0):
-            for name, f in factors.items():
-                dim = batch_dim[name] if isinstance(batch_dim, dict) else batch_dim
-                hook = in_thread(_variants_hook(f, variants, dim, name, rows))
-                handles.append(modules[name].register_forward_hook(hook))
+    hooks = {}
+    if not base_only(variants):
+        for name, f in factors.items():
+            dim = batch_dim[name] if isinstance(batch_dim, dict) else batch_dim
+            hooks[name] = _variants_hook(f, variants, dim, name, rows)
+    with forward_hooks(model, hooks):
         yield
-    finally:
-        for handle in handles:
-            handle.remove()
