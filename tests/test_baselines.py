@@ -125,7 +125,8 @@ def test_rnd_error_is_lower_on_its_training_embeddings():
 # ---- every monitor: one battery, one test id per monitor
 MONITOR_NAMES = list(MONITORS)
 SMALL = {"pfd": {"sigma": 0.5}, "sampling": {}, "ace": {"scale": 0.01},
-         "pca_kmeans": {"n_components": 3, "n_clusters": 2}, "rnd": {"epochs": 2}}
+         "pca_kmeans": {"n_components": 3, "n_clusters": 2}, "rnd": {"epochs": 2},
+         "activation_noise": {"sigma": 0.5}}
 
 
 @pytest.fixture(params=MONITOR_NAMES)

@@ -15,11 +15,11 @@ import pytest
 import torch
 
 from pfd_gym.bench import QUICK, BenchConfig, run_benchmark
-from pfd_gym.bench.config import STRENGTHS, eval_seed, id_seed
+from pfd_gym.bench.config import METHODS, STRENGTHS, eval_seed, id_seed
 from pfd_gym.bench.jobs import load_shard
 from pfd_gym.bench.report import PAPER, main_table, plain_table
 from pfd_gym.bench.protocol import Bench
-from pfd_gym.monitors import MONITORS, score_rollouts
+from pfd_gym.monitors import score_rollouts
 from pfd_gym.seeds import BENCH_EVAL_SEED_BASE, BENCH_ID_SEED_BASE, SEEDS_PER_TASK
 
 # alpha = 0.34 makes 2 calibration rollouts enough (k = ceil(3 * 0.66) = 2)
@@ -102,7 +102,7 @@ def test_every_rollout_is_recorded_once_and_every_monitor_scores_the_same_inputs
     run = bench.runs[0]
     record_files = sorted((root / "rec").rglob("*.pt"))
     assert len(record_files) == len(run.shards())  # one recording per shard, shared by every monitor
-    specs = {m: results["policies"][KEY]["methods"][m]["spec"] for m in MONITORS}
+    specs = {m: results["policies"][KEY]["methods"][m]["spec"] for m in METHODS}
     assert set(specs) == {"pfd", "sampling", "ace", "pca_kmeans", "rnd"}
     cal_members = run.sets["calibration"]
     traces = {m: bench.raw_scores(run, spec, "pos") for m, spec in specs.items()}

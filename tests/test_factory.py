@@ -46,6 +46,8 @@ def _bench_spec(name: str) -> dict:
         return {"method": "pfd", "sigma": SIGMA, "num_variants": K, "rank": 64, "seed": 0}
     if name in ("sampling", "ace"):
         return {"method": name, "num_samples": K, "seed": 0}
+    if name == "activation_noise":  # its own sigma (--monitor.noise_sigma), at its default here
+        return {"method": name, "num_variants": K, "seed": 0}
     if name == "rnd":
         return {"method": name, "seed": 0, "epochs": RND_EPOCHS}
     return {"method": name, "seed": 0, "n_components": 2, "n_clusters": 2}

@@ -12,11 +12,14 @@ import draccus
 class MonitorConfig:
     """Settings of ``--monitor``; each is given as ``--monitor.<name>=<value>``."""
 
-    # Monitors to run, comma-separated: pfd, sampling, ace, pca_kmeans, rnd. Several score the same episodes.
+    # Monitors to run, comma-separated: pfd, sampling, ace, pca_kmeans, rnd, activation_noise. Several score the
+    # same episodes.
     type: str = "pfd"
     # PFD's perturbation scale (default: the policy type's preset).
     sigma: float | None = None
-    # K: PFD variants, or Sampling / ACE samples.
+    # activation_noise's sigma: the noise's RMS relative to each token's activation RMS (default 0.1).
+    noise_sigma: float | None = None
+    # K: PFD / activation_noise variants, or Sampling / ACE samples.
     num_variants: int = 5
     # PFD's rank r.
     rank: int = 64
@@ -39,7 +42,8 @@ class MonitorConfig:
     # End an episode at its first alarm (one monitor and a threshold).
     terminate_on_alarm: bool = False
     # Score off the critical path (--monitor.async=true): the executed chunk comes back at the unmonitored
-    # latency and the other variants run in a worker thread; same actions, same scores (pfd, sampling, ace).
+    # latency and the other variants run in a worker thread; same actions, same scores (pfd, sampling, ace,
+    # activation_noise).
     # `async` is a Python keyword, so the field is `asynchronous` and --monitor.async is mapped onto it.
     asynchronous: bool = False
     # ACE: the env's action scale for delta actions (Meta-World: 0.01, pfd_gym.envs.METAWORLD_ACTION_SCALE);
@@ -113,8 +117,10 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
             "monitors or --monitor.record_reference the scores are computed after the episodes anyway\n"
         )
         sys.exit(2)
-    if cfg.asynchronous and cfg.names[0] not in ("pfd", "sampling", "ace"):
-        sys.stderr.write(f"{prog}: error: --monitor.async needs pfd, sampling or ace, got {cfg.type}\n")
+    if cfg.asynchronous and cfg.names[0] not in ("pfd", "sampling", "ace", "activation_noise"):
+        sys.stderr.write(
+            f"{prog}: error: --monitor.async needs pfd, sampling, ace or activation_noise, got {cfg.type}\n"
+        )
         sys.exit(2)
     if cfg.calibration and cfg.threshold is not None:
         sys.stderr.write(f"{prog}: error: give --monitor.calibration=<file> or --monitor.threshold=<float>, not both\n")

@@ -91,6 +91,7 @@ class MonitorSession:
                     **({"positions": "delta", "scale": c.ace_scale} if c.ace_scale else {"positions": "absolute"})},
             "pca_kmeans": {"n_components": c.n_components, "n_clusters": c.n_clusters, "seed": c.seed},
             "rnd": {"epochs": c.rnd_epochs, "seed": c.seed},
+            "activation_noise": {"sigma": c.noise_sigma, "num_variants": c.num_variants, "seed": c.seed},
         }[name]
 
     def build(self, name: str, policy, preprocessor=None, postprocessor=None):

@@ -1,6 +1,7 @@
 """Runtime failure monitors behind one interface: ``reset``, ``predict``, ``fit``, ``settings``."""
 
 from .ace import ACE, AbsolutePositions, DeltaPositions
+from .activation_noise import ActivationNoise
 from .asynchronous import AsyncMonitor, PendingScore, WorkerError
 from .base import Monitor, NotFittedError, describe_policy, weights_fingerprint
 from .embedding import RND, EmbeddingMonitor, PCAKMeans
@@ -23,6 +24,7 @@ __all__ = [
     "PFD",
     "RND",
     "AbsolutePositions",
+    "ActivationNoise",
     "AsyncMonitor",
     "DeltaPositions",
     "EmbeddingMonitor",

@@ -14,16 +14,17 @@ import numpy as np
 from torch import nn
 
 from .ace import ACE
+from .activation_noise import ActivationNoise
 from .base import Monitor
 from .embedding import RND, PCAKMeans
 from .pfd import PFD
 from .sampling import Sampling
 
 #: monitors by name, as the plugin and the benchmark select them
-MONITORS: dict[str, type[Monitor]] = {m.name: m for m in (PFD, Sampling, ACE, PCAKMeans, RND)}
+MONITORS: dict[str, type[Monitor]] = {m.name: m for m in (PFD, Sampling, ACE, PCAKMeans, RND, ActivationNoise)}
 
-#: K is ``num_variants`` for PFD and ``num_samples`` for the sampling-based monitors
-_K_PARAM = {"pfd": "num_variants", "sampling": "num_samples", "ace": "num_samples"}
+#: K is ``num_variants`` for PFD and activation noise and ``num_samples`` for the sampling-based monitors
+_K_PARAM = {"pfd": "num_variants", "activation_noise": "num_variants", "sampling": "num_samples", "ace": "num_samples"}
 
 
 def _step_stats(pipeline, key: str) -> dict | None:
@@ -81,11 +82,11 @@ def make_monitor(
     num_variants: int | None = None,
     **params: Any,
 ) -> Monitor:
-    """Monitor ``name`` (``pfd``, ``sampling``, ``ace``, ``pca_kmeans``, ``rnd``) for ``policy``.
+    """Monitor ``name`` (``pfd``, ``sampling``, ``ace``, ``pca_kmeans``, ``rnd``, ``activation_noise``) for ``policy``.
 
     ``params`` are the monitor's own ``__init__`` keywords; ``num_variants``
-    is K for any monitor that has one (PFD's variants, Sampling's and ACE's
-    samples).  ACE with ``positions="delta"`` (its default here) takes the
+    is K for any monitor that has one (PFD's and activation noise's variants,
+    Sampling's and ACE's samples).  ACE with ``positions="delta"`` (its default here) takes the
     action and state statistics from the policy's ``preprocessor`` and
     ``postprocessor`` when given, so that its settings say what it bins in;
     with ``integrate=True`` (hand positions, whose binning the normalisation

@@ -32,6 +32,20 @@ def repeat_noise(noise: torch.Tensor | None, copies: int) -> torch.Tensor | None
     return noise.repeat(copies, *([1] * (noise.ndim - 1)))
 
 
+def variant_groups(num_variants: int, mode: str, exact_base: bool) -> list[range]:
+    """The variants of each forward pass of a perturbation monitor, in order.
+
+    ``"sequential"``: one pass per variant; batched with ``exact_base``:
+    variant 0 alone (the unmonitored computation, bit for bit), then variants
+    1..K-1 in one pass; batched without it: all K in one pass.
+    """
+    if mode == "sequential":
+        return [range(k, k + 1) for k in range(num_variants)]
+    if exact_base:
+        return [range(0, 1), range(1, num_variants)]
+    return [range(0, num_variants)]
+
+
 @torch.no_grad()
 def run_passes(adapter: PolicyAdapter, batch: dict, passes: list[Pass], share_prefix: bool) -> torch.Tensor:
     """The chunks of every pass, stacked: (sum of copies, B, H, d).
