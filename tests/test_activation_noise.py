@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 import torch
 
-from pfd_gym.monitors import MONITORS, ActivationNoise, AsyncMonitor, make_monitor
+from pfd_gym.monitors import MONITORS, ActivationNoise, AsyncMonitor, NotFittedError, make_monitor
 from pfd_gym.perturb import episode_generator, resolve_targets
 from pfd_gym.policies import make_processors
 from pfd_gym.scoring import chunk_variance
@@ -239,6 +239,18 @@ def test_inferences_of_one_episode_scored_as_one_batch_score_as_one_by_one(smolv
         monitor.predict({k: v[i : i + 1] for k, v in batch.items()}, noise=noise[i : i + 1])[1] for i in range(2)
     ])
     torch.testing.assert_close(together, one_by_one)
+
+
+def test_reduce_is_pfds_option(smolvla):
+    policy, batch = smolvla
+    noise = _noise(policy)
+    chunks = ActivationNoise(policy, sigma=0.5, seed=1).variant_chunks(dict(policy._prepare_batch(batch)), noise)
+    _, u = ActivationNoise(policy, sigma=0.5, seed=1, reduce="position").predict(dict(batch), noise=noise)
+    torch.testing.assert_close(u, chunk_variance(chunks, "position"))
+    with pytest.raises(NotFittedError):
+        ActivationNoise(policy, reduce="normalized").predict(dict(batch), noise=noise)
+    with pytest.raises(ValueError, match="reduce must be one of"):
+        ActivationNoise(policy, reduce="l2")
 
 
 def test_factory_settings_and_errors(smolvla, act):

@@ -9,14 +9,14 @@ from ..perturb.activation import DEFAULT_SIGMA, draw_row_seeds, noised
 from ..perturb.lowrank import episode_generator
 from ..perturb.policy_types import known_type
 from ..perturb.targets import resolve_targets
-from ..scoring import chunk_variance
-from .base import Monitor
+from ..scoring import POSITION_DIMS
+from .base import VarianceMonitor
 from .passes import Pass, repeat_noise, split_passes, variant_groups
 
 MODES = ("batched", "sequential")
 
 
-class ActivationNoise(Monitor):
+class ActivationNoise(VarianceMonitor):
     """PFD's protocol with the second perturbation family: noise on the targets' outputs instead of their weights.
 
     Variant 0 is the base policy; in variant k >= 1 the output h of every
@@ -26,7 +26,8 @@ class ActivationNoise(Monitor):
     episode) (`pfd_gym.perturb.activation`).  Everything else is PFD's: the
     targets (the policy type's preset or glob patterns), K, one generation
     noise z0 shared by all variants, u_t the population variance of their
-    chunks, the batched / sequential passes and the asynchronous monitor.
+    chunks (with PFD's ``reduce`` option), the batched / sequential passes
+    and the asynchronous monitor.
 
     Args:
         policy: a lerobot policy (SmolVLA, pi0, pi0.5, ACT, ...) or any module
@@ -46,6 +47,9 @@ class ActivationNoise(Monitor):
             :class:`~pfd_gym.PFD`).
         batch_dim: batch axis inside the target layers (``None``: per layer,
             from the policy type's layouts); checked at every call.
+        reduce: what u_t averages, as for :class:`~pfd_gym.PFD` (``"mean"``,
+            ``"normalized"``, which needs ``fit(reference)``, or ``"position"``).
+        position_dims: the action dims ``reduce="position"`` keeps.
 
     Example (``policy`` and ``batch`` as for :class:`~pfd_gym.PFD`):
         >>> import torch
@@ -72,8 +76,11 @@ class ActivationNoise(Monitor):
         mode: str = "batched",
         batch_dim: int | None = None,
         exact_base: bool = True,
+        reduce: str = "mean",
+        position_dims=POSITION_DIMS,
     ):
         super().__init__(policy)
+        self._set_reduce(reduce, position_dims)
         if num_variants < 2:
             raise ValueError(f"num_variants must be >= 2 (variant 0 plus at least one perturbed), got {num_variants}")
         if mode not in MODES:
@@ -131,10 +138,11 @@ class ActivationNoise(Monitor):
         (`AsyncMonitor`); this inference's noise seeds are drawn here, in call
         order, so the score is the same wherever it runs.
         """
+        self._check_ready()
         first, rest = self._split_variants(batch, noise)
 
         def score() -> torch.Tensor:
-            return chunk_variance(torch.cat([first, rest()]).float())
+            return self.variance_score(torch.cat([first, rest()]))
 
         return first[0], score
 
