@@ -10,7 +10,7 @@ from ..perturb.policy_types import known_type
 from ..perturb.targets import resolve_targets
 from ..scoring import POSITION_DIMS
 from .base import VarianceMonitor
-from .passes import Pass, repeat_noise, split_passes
+from .passes import Pass, repeat_noise, split_passes, variant_groups
 
 MODES = ("batched", "sequential")
 
@@ -177,18 +177,11 @@ class PFD(VarianceMonitor):
 
     def _split_variants(self, batch: dict, noise: torch.Tensor | None):
         B = self._check_entries(batch)
-        K = self.num_variants
         if noise is None:
             device = next(self.policy.parameters()).device
             noise = self.adapter.sample_noise(B, device)
         elif noise.shape[0] != B:
             raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
-        if self.mode == "sequential":
-            groups = [range(k, k + 1) for k in range(K)]
-        elif self.exact_base:
-            groups = [range(0, 1), range(1, K)]
-        else:
-            groups = [range(0, K)]
         factors = self._factors
         passes = [
             Pass(
@@ -198,6 +191,6 @@ class PFD(VarianceMonitor):
                     self.policy, factors, v, batch_dim=self.batch_dims, rows=len(v) * B
                 ),
             )
-            for v in groups
+            for v in variant_groups(self.num_variants, self.mode, self.exact_base)
         ]
         return split_passes(self.adapter, batch, passes, self.adapter.can_share_prefix(self.target_names))
