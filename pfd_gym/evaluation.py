@@ -21,10 +21,7 @@ from .scoring import sliding_window
 
 def windowed(raw_traces: Sequence, window: int = 5, aggregate: str = "padded_mean") -> list[np.ndarray]:
     """U_t traces from raw u_t traces (:func:`pfd_gym.scoring.sliding_window`)."""
-    # The default is not passed on: a long benchmark run that imported pfd_gym.scoring before ``aggregate``
-    # existed imports this module later, at its evaluation stage, and must still get the paper's window.
-    options = {} if aggregate == "padded_mean" else {"aggregate": aggregate}
-    return [sliding_window(np.asarray(u, dtype=float), window, **options) for u in raw_traces]
+    return [sliding_window(np.asarray(u, dtype=float), window, aggregate) for u in raw_traces]
 
 
 def max_scores(traces: Sequence) -> np.ndarray:
