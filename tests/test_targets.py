@@ -31,6 +31,62 @@ def test_pattern_matching_nothing_lists_candidates(smolvla):
     assert "model.vlm_with_expert.vlm.model.text_model.layers.1.mlp.down_proj" in str(err.value)
 
 
+SMOLVLA_SETS = {
+    "preset": [f"model.vlm_with_expert.vlm.model.text_model.layers.{i}.mlp.down_proj" for i in (1, 2, 3)],
+    "expert": [f"model.vlm_with_expert.lm_expert.layers.{i}.mlp.down_proj" for i in (1, 2, 3)],
+    "vision": ["model.vlm_with_expert.vlm.model.vision_model.encoder.layers.1.mlp.fc2"],
+}
+ACT_SETS = {
+    "preset": [f"model.encoder.layers.{i}.linear2" for i in (1, 2, 3)],
+    "decoder": ["model.decoder.layers.0.linear2"],  # the decoder has one layer: none is left out
+}
+
+
+@pytest.mark.parametrize("fixture, expected", [("smolvla", SMOLVLA_SETS), ("act", ACT_SETS)])
+def test_named_target_sets_select_distinct_non_empty_layers_and_all_is_their_union(fixture, expected, request):
+    """Issue 13 point 2: where to perturb, as named sets of the policy type (pfd-bench's --target-ablation)."""
+    from pfd_gym.perturb import known_type
+
+    policy, batch = request.getfixturevalue(fixture)
+    names = known_type(policy).target_set_names
+    assert names == ("preset", *[n for n in expected if n != "preset"], "all")
+    resolved = {name: resolve_targets(policy, name) for name in names}
+    for name, layers in expected.items():
+        assert resolved[name] == layers, name
+    assert resolved["preset"] == resolve_targets(policy, "auto")
+    union = {n for name in expected for n in resolved[name]}
+    assert set(resolved["all"]) == union and len(resolved["all"]) == len(union)
+    chosen = [tuple(v) for v in resolved.values()]
+    assert all(chosen) and len(set(chosen)) == len(chosen)  # non-empty, and no two sets the same
+    for name in ("preset", *[n for n in expected if n != "preset"]):  # disjoint parts of the model
+        others = {n for other in expected if other != name for n in resolved[other]}
+        assert not set(resolved[name]) & others
+    for name in names:  # every set drives PFD on the real policy: K variants, a positive score
+        pfd = PFD(policy, sigma=0.5, num_variants=3, targets=name)
+        assert pfd.target_names == resolved[name]
+        pfd.reset(seed=0)
+        _, u = pfd.predict(batch)
+        assert u.shape == (2,) and (u > 0).all(), name
+
+
+def test_a_set_name_of_another_policy_type_or_a_set_pattern_matching_nothing_lists_candidates(act, monkeypatch):
+    import dataclasses
+
+    from pfd_gym.perturb import POLICY_TYPES
+    from pfd_gym.perturb.policy_types import TargetGroup
+
+    policy, _ = act
+    with pytest.raises(ValueError, match="matches no nn.Linear") as err:
+        resolve_targets(policy, "vision")  # SmolVLA's name: a glob for ACT
+    assert "model.encoder.layers.1.linear2" in str(err.value)
+    assert "Named target sets of this policy type: preset, decoder, all" in str(err.value)
+    broken = dataclasses.replace(POLICY_TYPES["act"], target_sets=(("decoder", (TargetGroup("model.dec.*.fc2"),)),))
+    monkeypatch.setitem(POLICY_TYPES, "act", broken)
+    with pytest.raises(ValueError, match="target pattern 'model.dec.\\*.fc2' matches no nn.Linear") as err:
+        resolve_targets(policy, "decoder")
+    assert "model.decoder.layers.0.linear2" in str(err.value)
+
+
 def test_unknown_policy_type_says_what_to_do():
     class Custom(nn.Module):
         def __init__(self):
@@ -70,6 +126,14 @@ def test_pi_presets_resolve_on_the_real_module_tree(kind):
     num_layers = len(policy.model.paligemma_with_expert.paligemma.model.language_model.layers)
     assert pfd.target_names == [f"{prefix}.{i}.mlp.down_proj" for i in range(1, num_layers)]
     assert pfd.sigma == 0.6 and pfd.adapter.stochastic
+    expert = resolve_targets(policy, "expert")
+    vision = resolve_targets(policy, "vision")
+    num_expert = len(policy.model.paligemma_with_expert.gemma_expert.model.layers)
+    assert expert == [f"model.paligemma_with_expert.gemma_expert.model.layers.{i}.mlp.down_proj"
+                      for i in range(1, num_expert)]
+    assert vision and all(n.startswith("model.paligemma_with_expert.paligemma.model.vision_tower.") and
+                          n.endswith(".mlp.fc2") for n in vision)
+    assert sorted(resolve_targets(policy, "all")) == sorted(pfd.target_names + expert + vision)
     pfd.reset()
     first = pfd.factors[pfd.target_names[0]]
     d_out, d_in = policy.get_submodule(pfd.target_names[0]).weight.shape

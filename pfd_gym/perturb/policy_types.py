@@ -19,6 +19,14 @@ from .adapters import PiAdapter, PolicyAdapter, SmolVLAAdapter
 
 
 @dataclass(frozen=True)
+class TargetGroup:
+    """Some ``nn.Linear`` layers of a policy: a glob over module names, with or without its first layer."""
+
+    pattern: str
+    skip_first: bool = True  # leave the match with the lowest layer index out
+
+
+@dataclass(frozen=True)
 class PolicyType:
     """One lerobot policy family."""
 
@@ -31,6 +39,26 @@ class PolicyType:
     # (glob over module names, batch axis) for layers whose inputs do not put the batch on axis 0;
     # it holds for any target of the policy, preset or not
     layouts: tuple[tuple[str, int], ...] = ()
+    # named target sets beside the preset, for "where to perturb" (issue 13 point 2; pfd-bench's
+    # --target-ablation): (name, groups); "preset" is always the preset itself
+    target_sets: tuple[tuple[str, tuple[TargetGroup, ...]], ...] = ()
+
+    @property
+    def preset_groups(self) -> tuple[TargetGroup, ...]:
+        return (TargetGroup(self.targets, self.skip_first),)
+
+    @property
+    def target_set_names(self) -> tuple[str, ...]:
+        return ("preset", *(name for name, _ in self.target_sets))
+
+    def target_set(self, name: str) -> tuple[TargetGroup, ...]:
+        """The groups of the named target set (``"preset"``: the preset's own)."""
+        if name == "preset":
+            return self.preset_groups
+        sets = dict(self.target_sets)
+        if name not in sets:
+            raise ValueError(f"no target set {name!r} for this policy type; named sets: {', '.join(self.target_set_names)}")
+        return sets[name]
 
     def batch_dim(self, name: str) -> int:
         """The batch (and variant) axis of module ``name``'s input and output."""
@@ -41,30 +69,63 @@ class PolicyType:
 
 
 _PI_TARGETS = "model.paligemma_with_expert.paligemma.model.language_model.layers.*.mlp.down_proj"
+_PI = "model.paligemma_with_expert."
+_SMOLVLA = "model.vlm_with_expert."
+_SMOLVLA_TARGETS = _SMOLVLA + "vlm.model.text_model.layers.*.mlp.down_proj"
+_ACT_TARGETS = "model.encoder.layers.*.linear2"
+
+
+def _with_all(preset: str, skip_first: bool, sets: dict[str, tuple[TargetGroup, ...]]):
+    """``sets`` plus ``"all"``: the preset's groups and every group of ``sets``."""
+    groups = [TargetGroup(preset, skip_first)] + [g for gs in sets.values() for g in gs]
+    return (*sets.items(), ("all", tuple(groups)))
+
+
+#: Where else to perturb (issue 13 point 2), per family: the same kind of layer as the preset (the MLP's
+#: output projection, every layer but the first) in the action expert and in the vision encoder; ACT's
+#: decoder (one layer in lerobot's default and in act_mw4, so none is left out); "all": the preset and those.
+_PI_SETS = _with_all(_PI_TARGETS, True, {
+    "expert": (TargetGroup(_PI + "gemma_expert.model.layers.*.mlp.down_proj"),),
+    "vision": (TargetGroup(_PI + "paligemma.model.vision_tower.vision_model.encoder.layers.*.mlp.fc2"),),
+})
 #: the sweep of a policy type without one of its own
 DEFAULT_SIGMA_GRID = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 
 POLICY_TYPES: dict[str, PolicyType] = {
     "smolvla": PolicyType(
-        targets="model.vlm_with_expert.vlm.model.text_model.layers.*.mlp.down_proj",
+        targets=_SMOLVLA_TARGETS,
         sigma=0.1,
         sigma_grid=DEFAULT_SIGMA_GRID,
         embedding_module="model.action_out_proj",
         adapter=SmolVLAAdapter,
+        target_sets=_with_all(_SMOLVLA_TARGETS, True, {
+            "expert": (TargetGroup(_SMOLVLA + "lm_expert.layers.*.mlp.down_proj"),),
+            "vision": (TargetGroup(_SMOLVLA + "vlm.model.vision_model.encoder.layers.*.mlp.fc2"),),
+        }),
     ),
     "pi0": PolicyType(_PI_TARGETS, sigma=0.6, sigma_grid=DEFAULT_SIGMA_GRID,
-                      embedding_module="model.action_out_proj", adapter=PiAdapter),
+                      embedding_module="model.action_out_proj", adapter=PiAdapter, target_sets=_PI_SETS),
     "pi05": PolicyType(_PI_TARGETS, sigma=0.6, sigma_grid=DEFAULT_SIGMA_GRID,
-                       embedding_module="model.action_out_proj", adapter=PiAdapter),
+                       embedding_module="model.action_out_proj", adapter=PiAdapter, target_sets=_PI_SETS),
     # ACT's transformers (encoder, decoder, VAE encoder) are sequence-first: (S, B, D) inside their layers.
     "act": PolicyType(
-        targets="model.encoder.layers.*.linear2",
+        targets=_ACT_TARGETS,
         sigma=0.05,
         sigma_grid=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5),
         embedding_module="model.action_head",
         layouts=(("model.encoder.*", 1), ("model.decoder.*", 1), ("model.vae_encoder.*", 1)),
+        target_sets=_with_all(_ACT_TARGETS, True, {
+            "decoder": (TargetGroup("model.decoder.layers.*.linear2", skip_first=False),),
+        }),
     ),
 }
+
+
+def target_set_names() -> tuple[str, ...]:
+    """Every target-set name some policy type defines, ``"preset"`` first."""
+    names = {n: None for info in POLICY_TYPES.values() for n in info.target_set_names}
+    return tuple(names)
+
 
 def policy_type(policy: nn.Module) -> str | None:
     """The lerobot policy type (``config.type`` or the class's ``name``), if any."""
