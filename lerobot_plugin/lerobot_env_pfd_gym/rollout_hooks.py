@@ -48,6 +48,8 @@ logger = logging.getLogger(__name__)
 PROG = "lerobot-rollout"
 #: strategies whose episodes an alarm can end or hand over
 HONOURING = ("episodic", "dagger")
+#: lerobot 0.6.1's inference engines: sync (select_action on the control thread), rtc (`.rtc`)
+ENGINES = ("sync", "rtc")
 RECORD_NAME = "pfd_rollout.json"
 
 
@@ -60,11 +62,15 @@ def check_options(mcfg: MonitorConfig) -> None:
     """What lerobot-rollout cannot do with the --monitor options (lerobot-eval can)."""
     if len(mcfg.names) != 1:
         _refuse(f"--monitor under lerobot-rollout scores one monitor while the robot runs, got {mcfg.type}")
-    if mcfg.calibrate or mcfg.record_reference:
+    if mcfg.record_reference:
         _refuse(
-            "--monitor.calibrate and --monitor.record_reference need the episodes' success, which lerobot-rollout "
-            "does not know; make the calibration record with lerobot-eval --monitor.calibrate=<file> on the same "
-            "checkpoint and pass it with --monitor.calibration=<file>"
+            "--monitor.record_reference needs the episodes' inputs after the episodes, which lerobot-rollout does not "
+            "keep; record the reference set with lerobot-eval --monitor.record_reference=<dir> on the same checkpoint"
+        )
+    if mcfg.calibrate and mcfg.terminate_on_alarm:
+        _refuse(
+            "--monitor.calibrate calibrates on whole successful episodes; --monitor.terminate_on_alarm would end them "
+            "at an alarm: leave it off while calibrating"
         )
 
 
@@ -83,14 +89,8 @@ def check_rollout_config(cfg) -> None:
             "(the alarm hands control to the teleoperator)"
         )
     inference = getattr(cfg.inference, "type", "sync")
-    if inference != "sync":
-        _refuse(
-            f"--monitor does not work with --inference.type={inference}: real-time chunking computes each chunk "
-            "in a background thread guided by the previous chunk's leftover actions (inference_delay, "
-            "prev_chunk_left_over), which pfd-gym's monitors do not perturb or score, so the scores would not be "
-            "the calibrated ones; use --inference.type=sync (with --monitor.async=true to keep the perturbed "
-            "variants off the control loop's critical path)"
-        )
+    if inference not in ENGINES:
+        _refuse(f"--monitor knows the inference engines {', '.join(ENGINES)}, not --inference.type={inference}")
     if cfg.use_torch_compile:
         _refuse("--monitor does not work with --use_torch_compile=true (the compiled chunk method bypasses the "
                 "monitor); leave it off")
@@ -113,6 +113,8 @@ class RolloutMonitor:
         self.threshold = math.inf
         self.episodes: list[dict] = []
         self.dataset_root: Path | None = None
+        self.engine = "sync"
+        self._monitor = None
 
     # ---- features
     def extra_features(self) -> dict[str, dict]:
@@ -124,12 +126,28 @@ class RolloutMonitor:
         from pfd_gym.wrapper.tap import PolicyTap
 
         policy = ctx.policy.policy
+        inference = ctx.runtime.cfg.inference
+        self.engine = getattr(inference, "type", "sync")
+        if self.engine == "rtc":
+            from .rtc import RTCTap, check_rtc_policy, rtc_settings
+
+            check_rtc_policy(policy)  # before the monitor is built
+            self.session.inference = rtc_settings(inference)  # a threshold is calibrated under one engine
         monitors = self.session.monitors(policy, ctx.policy.preprocessor, ctx.policy.postprocessor)
-        monitor = monitors[self.name]
+        monitor = self._monitor = monitors[self.name]
         if self.session.threshold is not None:
             self.threshold = float(self.session.threshold)
+        robot = ctx.hardware.robot_wrapper.inner
+        if self.cfg.calibrate and not hasattr(robot, "add_step_listener"):
+            raise ValueError(
+                f"--monitor.calibrate needs the episodes' success, which {type(robot).__name__} does not report "
+                f"(pfd-gym's --robot.type=metaworld does); calibrate on a robot that reports success, or with "
+                f"lerobot-eval --monitor.calibrate=<file> (no real-time chunking)"
+            )
         runner = AsyncMonitor(monitor) if self.cfg.asynchronous else None
-        self.tap = PolicyTap(policy, monitor, runner)
+        # sync: the control thread calls select_action; rtc: the engine's thread calls predict_action_chunk
+        # with its guidance, which RTCTap hands to every variant
+        self.tap = (RTCTap if self.engine == "rtc" else PolicyTap)(policy, monitor, runner)
         self.tap.attach()
         self.strategy, self.strategy_type = strategy, strategy_type
         self.dataset = dataset = ctx.data.dataset
@@ -138,7 +156,6 @@ class RolloutMonitor:
         if missing:
             raise ValueError(f"--monitor: the dataset lacks the score columns {missing} (a resumed dataset "
                              f"recorded without --monitor?); record into a new dataset")
-        robot = ctx.hardware.robot_wrapper.inner
         self._saw_success = False
         if hasattr(robot, "add_step_listener"):  # pfd-gym's Meta-World robot tells success
             robot.add_step_listener(self._on_step)
@@ -183,8 +200,26 @@ class RolloutMonitor:
 
     def release(self) -> None:
         if self.tap is not None:
+            self._stale = getattr(self.tap, "stale", 0)
             self.tap.release()
             self.tap = None
+
+    _stale = 0
+
+    def write_calibration(self) -> None:
+        """--monitor.calibrate: a record from the U_max of the episodes that ended in success (under this engine)."""
+        if not self.cfg.calibrate or self._monitor is None:
+            return
+        from pfd_gym.calibration import CalibrationRecord
+        from pfd_gym.monitors import describe_policy
+
+        u_max = [e["max_score"] for e in self.episodes if e["end_reason"] == C.end_reason(alarm=False, success=True)
+                 and e["max_score"] is not None]
+        record = CalibrationRecord.from_scores(u_max, self.cfg.alpha, self.session.calibration_settings(self._monitor),
+                                               policy=describe_policy(self._monitor.policy))
+        record.save(self.cfg.calibrate)
+        logger.info("pfd-gym: calibrated %s on %d successful episodes: threshold %.6g -> %s", self.name, len(u_max),
+                    record.threshold, self.cfg.calibrate)
 
     # ---- episodes
     def _start_episode(self) -> None:
@@ -315,6 +350,9 @@ class RolloutMonitor:
             "terminate_on_alarm": self.cfg.terminate_on_alarm,
             "asynchronous": self.cfg.asynchronous,
             "strategy": self.strategy_type,
+            "inference": self.session.inference or {"type": self.engine},
+            # rtc: inferences in flight when an episode ended, computed with its factors and not counted after it
+            "stale_inferences": getattr(self.tap, "stale", 0) if self.tap is not None else self._stale,
             "episodes": self.episodes,
         }
         path = self.dataset_root / RECORD_NAME
@@ -363,6 +401,7 @@ def install_rollout_hooks(mcfg: MonitorConfig) -> RolloutMonitor:
                 finally:
                     monitor.release()
                     monitor.write_record()
+                monitor.write_calibration()  # after lerobot has saved everything; raises if too few successes
 
             strategy.setup, strategy.teardown = monitored_setup, monitored_teardown
             return strategy

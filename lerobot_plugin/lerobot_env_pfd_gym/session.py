@@ -77,6 +77,9 @@ class MonitorSession:
         self._monitors: dict[str, Any] | None = None
         self.threshold: float | None = None
         self._policy = None
+        #: the inference engine the chunks are computed under, where it is not lerobot's plain chunk call
+        #: (lerobot-rollout --inference.type=rtc: `rtc.rtc_settings`); a threshold is calibrated under one
+        self.inference: dict | None = None
         #: dataset roots --eval.recording=true created in this run (a later batch appends to them)
         self.recorded_roots: set[str] = set()
 
@@ -117,7 +120,8 @@ class MonitorSession:
             if self.cfg.calibration:
                 (only,) = self._monitors.values()
                 record = CalibrationRecord.load(self.cfg.calibration)
-                record.check(settings_for(only, self.cfg.window))
+                check_engine(record, self.inference, self.cfg.calibration)
+                record.check(self.calibration_settings(only))
                 self.threshold = float(record.threshold)
             elif self.cfg.threshold is not None:
                 self.threshold = float(self.cfg.threshold)
@@ -183,11 +187,43 @@ class MonitorSession:
         """Give the monitors' policy back untouched (nothing is attached between rollouts)."""
         self._monitors = self._monitors or {}
 
+    def calibration_settings(self, monitor) -> dict:
+        """What a threshold of ``monitor`` depends on in this run: its settings, the window, the engine."""
+        settings = settings_for(monitor, self.cfg.window)
+        return settings if self.inference is None else {**settings, "inference": dict(self.inference)}
+
     def settings(self) -> dict[str, dict]:
-        return {name: settings_for(m, self.cfg.window) for name, m in (self._monitors or {}).items()}
+        return {name: self.calibration_settings(m) for name, m in (self._monitors or {}).items()}
 
     def reference_set(self) -> ReferenceSet:
         return ReferenceSet([e.recording for e in self.episodes if e.success and e.recording is not None])
+
+
+def check_engine(record: CalibrationRecord, inference: dict | None, path) -> None:
+    """Refuse a threshold calibrated under another inference engine than this run's, saying what to do.
+
+    Records made by lerobot-eval, pfd-bench or lerobot-rollout's sync engine carry no ``inference`` entry:
+    their chunks are the policy's plain samples.  Under real-time chunking every chunk is a sample guided
+    towards the previous chunk's leftover actions, another distribution of the variants' spread.
+    """
+    recorded = record.monitor.get("inference")
+    now_rtc, was_rtc = (inference or {}).get("type") == "rtc", (recorded or {}).get("type") == "rtc"
+    if now_rtc and not was_rtc:
+        raise ValueError(
+            f"--monitor.calibration={path} was calibrated on chunks computed without real-time chunking (lerobot-eval, "
+            f"pfd-bench or lerobot-rollout --inference.type=sync); under --inference.type=rtc every chunk is guided "
+            f"towards the previous chunk's leftover actions, so that threshold does not hold. Calibrate under RTC: "
+            f"lerobot-rollout --inference.type=rtc (the same --inference.rtc.* options) --monitor.calibrate=<file> on "
+            f"successful in-distribution episodes of a robot that reports success (--robot.type=metaworld), or run "
+            f"this record with --inference.type=sync"
+        )
+    if was_rtc and not now_rtc:
+        raise ValueError(
+            f"--monitor.calibration={path} was calibrated under real-time chunking (lerobot-rollout "
+            f"--inference.type=rtc: chunks guided towards the previous chunk's leftover actions), and this run computes "
+            f"plain chunks; use it with lerobot-rollout --inference.type=rtc and the same --inference.rtc.* options, "
+            f"or calibrate with lerobot-eval --monitor.calibrate=<file>"
+        )
 
 
 def as_float(x) -> float | None:
