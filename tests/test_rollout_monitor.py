@@ -336,12 +336,11 @@ def test_dagger_corrections_only_the_alarm_hands_over_and_the_expert_frames_are_
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (("--strategy.type=episodic", "--inference.type=rtc"), "does not work with --inference.type=rtc"),
         (("--strategy.type=sentry",), "cannot honour the alarm with --strategy.type=sentry"),
         (("--strategy.type=highlight",), "cannot honour the alarm with --strategy.type=highlight"),
         (("--strategy.type=base",), "cannot honour the alarm with --strategy.type=base"),
     ],
-    ids=["rtc", "sentry", "highlight", "base"],
+    ids=["sentry", "highlight", "base"],
 )
 def test_what_cannot_honour_the_alarm_is_refused_before_the_robot_connects(checkpoint, tmp_path, extra, message):
     proc, _ = run_rollout(checkpoint, tmp_path, *extra, "--monitor", "pfd", "--monitor.threshold=0.1", expect=2,
@@ -351,9 +350,12 @@ def test_what_cannot_honour_the_alarm_is_refused_before_the_robot_connects(check
 
 
 def test_options_lerobot_rollout_cannot_use_are_refused(checkpoint, tmp_path):
+    proc, _ = run_rollout(checkpoint, tmp_path, *EPISODIC, "--monitor", "pfd",
+                          f"--monitor.record_reference={tmp_path / 'r'}", expect=2)
+    assert "lerobot-rollout: error: --monitor.record_reference" in proc.stderr and "lerobot-eval" in proc.stderr
     proc, _ = run_rollout(checkpoint, tmp_path, *EPISODIC, "--monitor", "pfd", f"--monitor.calibrate={tmp_path / 'c'}",
-                          expect=2)
-    assert "lerobot-rollout: error: --monitor.calibrate" in proc.stderr and "lerobot-eval" in proc.stderr
+                          "--monitor.threshold=0.1", "--monitor.terminate_on_alarm=true", expect=2)
+    assert "lerobot-rollout: error: --monitor.calibrate calibrates on whole successful episodes" in proc.stderr
     proc, _ = run_rollout(checkpoint, tmp_path, *EPISODIC, "--monitor", "pfd", "--monitor.terminate_on_alarm=true",
                           expect=2)
     assert "needs --monitor.calibration=<file> or --monitor.threshold=<float>" in proc.stderr
