@@ -525,11 +525,13 @@ def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_
     copy = tmp_path / "copy"
     shutil.copytree(root, copy)
     ablated = config.replace(aggregate_ablation=["padded_mean", "mean", "max"],
-                             reduce_ablation=["mean", "normalized", "position"], figures=False)
+                             reduce_ablation=["mean", "normalized", "position"],
+                             target_ablation=["preset", "expert", "vision", "all", "decoder"], figures=False)
     out = run_benchmark(ablated, copy, workers=1, progress=False)
     computed = out["_computed"]
     assert "record" not in computed  # the same recordings
-    # new raw scores only for the new reductions of PFD and Sampling; the aggregations reuse the stored ones
+    # new raw scores only for the new reductions of PFD and Sampling and PFD's other targets; the aggregations
+    # reuse the stored ones
     assert {rel.split("/")[2].rsplit("_", 1)[0] for rel in computed["score"]} == {"pfd", "sampling"}
     assert len(computed["fit"]) == 2  # the action spread of PFD and of Sampling for "normalized"
     assert _numbers(out) == _numbers(results)  # the main tables are those of the run without ablations
@@ -576,9 +578,135 @@ def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_
         raw = bench.raw_scores(member_run, spec, "pos")
         assert all(np.isfinite(u).all() for u in raw)
 
+    # issue 13 point 2: PFD with the policy type's other target sets; ACT's "decoder" is not SmolVLA's
+    from pfd_gym.bench.policies import load_policy
+    from pfd_gym.perturb import resolve_targets
+
+    tgt = run["target_ablation"]
+    assert list(tgt) == ["preset", "expert", "vision", "all"] and all(set(v) == {"pfd"} for v in tgt.values())
+    assert tgt["preset"]["pfd"]["spec"] == main_spec and tgt["preset"]["pfd"]["pvalue_vs_main"] is None
+    assert _json(tgt["preset"]["pfd"]["metrics"]) == _json({s: run["methods"]["pfd"]["metrics"][s] for s in shifted})
+    policy = load_policy("tiny-random-smolvla").policy
+    layers = {name: tuple(entry["pfd"]["targets"]) for name, entry in tgt.items()}
+    assert len(set(layers.values())) == 4 and all(layers.values())  # four distinct, non-empty sets
+    for name, entry in tgt.items():
+        assert list(layers[name]) == resolve_targets(policy, name)
+        if name != "preset":
+            assert entry["pfd"]["spec"] == {**main_spec, "targets": name}
+            assert set(entry["pfd"]["pvalue_vs_main"]) == set(shifted)
+            assert all(np.isfinite(u).all() for u in bench.raw_scores(member_run, entry["pfd"]["spec"], "pos"))
+
+    # results.md: one section per ablation; every other section exactly that of the run without them
+    from pfd_gym.bench.report import markdown
+
+    text = (copy / "results.md").read_text()
+    for title in ABLATION_TITLES[:3]:
+        assert text.count(title) == 1, title
+    assert ABLATION_TITLES[3] not in text  # no activation noise in this run
+    assert "| PFD, max |" in text and "| *null* (control), mean |" in text and "| PFD, reduce=normalized |" in text
+    assert "| PFD, vision |" in text and "| PFD, preset (main) |" in text
+    assert _strip_ablations(markdown({**out, "timing": {}})) == markdown({**results, "timing": {}})
+    assert not any(t in (root / "results.md").read_text() for t in ABLATION_TITLES)
+
+
+ABLATION_TITLES = ("### Where to perturb", "### What to compare", "### How to aggregate over time",
+                   "### The perturbation family")
+
+
+def _strip_ablations(text: str) -> str:
+    """``text`` without the ablation sections (each from its title to the next heading)."""
+    lines, out, skip = text.split("\n"), [], False
+    for line in lines:
+        if line.startswith("#"):
+            skip = line.startswith(ABLATION_TITLES)
+        if not skip:
+            out.append(line)
+    return "\n".join(out)
+
 
 def _json(value) -> str:
     return json.dumps(value, sort_keys=True)
+
+
+#: the keys of results.json and of one policy's entry in a run of the default options (MINI adds the
+#: sigma sensitivity); the ablations and activation noise add theirs only when configured
+RESULT_KEYS = {"policies", "config", "timing", "paper", "command", "figures"}
+POLICY_KEYS = {"policy", "suite", "tasks", "policy_type", "stochastic", "fingerprint", "image_size", "sigma",
+               "sigma_selection", "methods", "controls", "not_applicable", "k_ablation", "sets", "pfd_beats",
+               "sigma_sensitivity", "curves", "shifts"}
+
+
+def test_the_default_configuration_keeps_its_results_keys_and_methods(mini):
+    _, root, results = mini
+    data = json.loads((root / "results.json").read_text())
+    assert set(data) == RESULT_KEYS
+    assert set(data["policies"][KEY]) == POLICY_KEYS
+    assert set(data["policies"][KEY]["methods"]) == set(METHODS) == {"pfd", "sampling", "ace", "pca_kmeans", "rnd"}
+    assert "activation_noise" not in QUICK.methods and QUICK.target_ablation == [] and QUICK.noise_sigma is None
+    # the config records the two new options at their defaults
+    assert data["config"]["target_ablation"] == [] and data["config"]["noise_sigma"] is None
+
+
+def test_activation_noise_is_scored_beside_pfd_on_the_same_recordings_reproducibly(mini, tmp_path):
+    """Issue 13 point 5 in pfd-bench: --methods ...,activation_noise, with its sigma and the target ablation."""
+    from pfd_gym.bench.report import markdown
+
+    config, root, results = mini
+    shifted = ["pos", "env", "obj"]
+    noisy = config.replace(methods=[*METHODS, "activation_noise"], noise_sigma=0.2,
+                           target_ablation=["preset", "expert"], figures=False)
+    outs = []
+    for name in ("a", "b"):  # two fresh copies of the finished run: the same seed gives the same numbers
+        copy = tmp_path / name
+        shutil.copytree(root, copy)
+        outs.append(run_benchmark(noisy, copy, workers=1, progress=False))
+    out = outs[0]
+    assert "record" not in out["_computed"]
+    assert {rel.split("/")[2].rsplit("_", 1)[0] for rel in out["_computed"]["score"]} == {"pfd", "activation_noise"}
+    run = out["policies"][KEY]
+    for m in METHODS:  # the other methods' numbers are the main run's
+        assert _json(run["methods"][m]["metrics"]) == _json(results["policies"][KEY]["methods"][m]["metrics"])
+    spec = run["methods"]["activation_noise"]["spec"]
+    assert spec == {"method": "activation_noise", "sigma": 0.2, "num_variants": config.num_variants,
+                    "seed": config.monitor_seed}
+    bench = _bench(noisy, tmp_path / "a")
+    raw = bench.raw_scores(bench.runs[0], spec, "pos")
+    assert [len(u) for u in raw] == [m.inferences for m in bench.runs[0].sets["pos"]]
+    assert all(np.isfinite(u).all() and (u > 0).all() for u in raw)
+    assert set(run["pfd_beats"]["activation_noise"]) == set(shifted)
+    tgt = run["target_ablation"]
+    assert set(tgt["expert"]) == {"pfd", "activation_noise"}
+    assert tgt["expert"]["activation_noise"]["spec"] == {**spec, "targets": "expert"}
+    assert tgt["preset"]["activation_noise"]["pvalue_vs_main"] is None
+    keys = ("methods", "pfd_beats", "target_ablation", "controls")
+    assert _json({k: run[k] for k in keys}) == _json({k: outs[1]["policies"][KEY][k] for k in keys})
+    text = markdown(out)
+    assert _strip_timing(text) == _strip_timing(markdown(outs[1]))
+    assert "| ActNoise |" in text and "| ActNoise, expert |" in text
+    assert "| PFD (low-rank weights, sigma " in text and "| ActNoise (activation noise, sigma 0.2) |" in text
+    assert text.count(ABLATION_TITLES[3]) == 1 and text.count(ABLATION_TITLES[0]) == 1
+
+
+def _strip_timing(text: str) -> str:
+    return "\n".join(line for line in text.split("\n") if not line.startswith("Wall time"))
+
+
+def test_a_deterministic_policy_gets_activation_noise_and_its_own_target_sets(tmp_path):
+    """ACT: activation noise applies (no sampling needed); its target sets are preset, decoder, all."""
+    config = MINI.replace(policies=["tiny-random-act"], shifts=["pos"], sigma=0.05, k_ablation=[],
+                          sigma_sensitivity=False, sigma_sweep_policies=[], methods=["pfd", "activation_noise"],
+                          target_ablation=["preset", "expert", "decoder", "all"], figures=False)
+    results = run_benchmark(config, tmp_path, workers=1, progress=False)
+    run = results["policies"]["mw4/tiny-random-act"]
+    assert set(run["methods"]) == {"pfd", "activation_noise"} and not run["not_applicable"]
+    tgt = run["target_ablation"]
+    assert list(tgt) == ["preset", "decoder", "all"]  # "expert" is SmolVLA's and pi0's
+    assert tgt["decoder"]["pfd"]["targets"] == ["model.decoder.layers.0.linear2"]
+    assert tgt["all"]["pfd"]["targets"] == [f"model.encoder.layers.{i}.linear2" for i in (1, 2, 3)] + \
+        ["model.decoder.layers.0.linear2"]
+    text = (tmp_path / "results.md").read_text()
+    assert "| PFD, decoder | 1 |" in text and "| ActNoise, all | 4 |" in text
+    assert "decoder: `model.decoder.layers.{0}.linear2`" in text
 
 
 def test_score_options_of_a_config_are_checked_and_reach_the_cli():
@@ -596,3 +724,31 @@ def test_score_options_of_a_config_are_checked_and_reach_the_cli():
         ["--aggregate", "max", "--aggregate-ablation", "padded_mean,max", "--reduce-ablation", "none"]))
     assert (config.aggregate, config.aggregate_ablation, config.reduce_ablation) == ("max", ["padded_mean", "max"], [])
     assert QUICK.aggregate == "padded_mean" and QUICK.aggregate_ablation == [] and QUICK.reduce_ablation == []
+
+
+def test_activation_noise_and_target_sets_are_checked_and_reach_the_cli():
+    from pfd_gym.bench import cli
+
+    for changes, message in [
+        ({"target_ablation": ["preset", "text"]}, "target_ablation must be one of 'preset', 'expert', 'vision', "
+                                                  "'all', 'decoder'; got 'text'"),
+        ({"methods": ["pfd", "act_noise"]}, r"unknown methods \['act_noise'\]; valid: .*rnd, activation_noise"),
+        ({"noise_sigma": -0.1}, "noise_sigma must be >= 0"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            MINI.replace(**changes).validate()
+    MINI.replace(methods=["pfd", "activation_noise"], target_ablation=["preset", "decoder"]).validate()
+    config = cli.config_from_args(cli.build_parser().parse_args(
+        ["--methods", "pfd,activation_noise", "--noise-sigma", "0.3", "--target-ablation", "preset,expert,vision,all"]))
+    assert (config.methods, config.noise_sigma, config.target_ablation) == (
+        ["pfd", "activation_noise"], 0.3, ["preset", "expert", "vision", "all"])
+    default = cli.config_from_args(cli.build_parser().parse_args([]))
+    assert default == QUICK and default.methods == list(METHODS) and "activation_noise" not in default.methods
+    assert cli.config_from_args(cli.build_parser().parse_args(["--target-ablation", "none"])).target_ablation == []
+    spec = Bench(MINI.replace(noise_sigma=None), "/nonexistent").spec(None, "activation_noise")
+    from pfd_gym.perturb.activation import DEFAULT_SIGMA
+
+    assert spec == {"method": "activation_noise", "sigma": DEFAULT_SIGMA, "num_variants": 5, "seed": 0}
+    bench = Bench(MINI.replace(noise_sigma=0.3, monitor_options={"activation_noise": {"sigma": 0.05}}), "/nonexistent")
+    assert bench.spec(None, "activation_noise")["sigma"] == 0.05  # the monitor option wins
+    assert bench.spec(None, "pfd", sigma=0.1, targets="preset") == bench.spec(None, "pfd", sigma=0.1)

@@ -3,6 +3,8 @@
     pfd-bench                      # quick: suite mw4, SmolVLA, small sets (about 10 min on 2 cores)
     pfd-bench --full --workers 2   # docs/benchmark.md: both policies at the paper's set sizes
     pfd-bench --full --backend ray --ray-address auto --out /shared/bench   # the same on a Ray cluster
+    pfd-bench --full --out ~/.cache/pfd_gym/bench/full --target-ablation preset,expert,vision,decoder,all \\
+        --methods pfd,sampling,ace,pca_kmeans,rnd,activation_noise   # + issue 13's targets and families, same recordings
     pfd-bench --policies tiny-random-smolvla --tasks drawer-open-v3 --label-rule seed_parity \\
         --ref-per-task 2 --cal-per-task 19 --eval-per-task 2 --max-episode-steps 20   # protocol smoke test
 
@@ -25,7 +27,9 @@ from pathlib import Path
 
 from ..envs import SHIFTS
 from ..scoring import AGGREGATES, REDUCTIONS
-from .config import METHODS, PRESETS
+from ..perturb.activation import DEFAULT_SIGMA as NOISE_SIGMA
+from ..perturb.policy_types import target_set_names
+from .config import METHODS, OPTIONAL_METHODS, PRESETS
 
 DEFAULT_HOME = Path(os.environ.get("PFD_GYM_BENCH", Path.home() / ".cache" / "pfd_gym" / "bench"))
 
@@ -81,7 +85,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tasks", type=_csv, help="restrict the suite to these tasks")
     p.add_argument("--shifts", type=_csv, help=f"subset of {','.join(SHIFTS)}")
     p.add_argument("--strength", type=_strengths, help="e.g. pos=0.5,env=1.0 (default: the env's defaults)")
-    p.add_argument("--methods", type=_csv, help=f"subset of {','.join(METHODS)}")
+    p.add_argument("--methods", type=_csv,
+                   help=f"subset of {','.join(METHODS)} (the default), and {','.join(OPTIONAL_METHODS)} "
+                        f"when named (activation noise, the second perturbation family)")
     p.add_argument("--ref-per-task", type=int)
     p.add_argument("--cal-per-task", type=int)
     p.add_argument("--eval-per-task", type=int)
@@ -107,6 +113,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--reduce-ablation", type=_names,
                    help=f"also re-score PFD and Sampling with these reductions, e.g. {','.join(REDUCTIONS)} "
                         f"('none' for no ablation)")
+    p.add_argument("--target-ablation", type=_names,
+                   help=f"also re-score PFD (and activation_noise, when a method) with these named target sets, "
+                        f"e.g. preset,expert,vision,all (SmolVLA) or preset,decoder,all (ACT); a policy skips the "
+                        f"names its type lacks; known: {','.join(target_set_names())} ('none' for no ablation)")
+    p.add_argument("--noise-sigma", type=float,
+                   help=f"sigma of the activation_noise method (relative to each token's activation RMS; default "
+                        f"{NOISE_SIGMA:g}); not the scale of PFD's sigma")
     p.add_argument("--monitor-seed", type=int)
     p.add_argument("--label-rule", choices=("env", "seed_parity"),
                    help="seed_parity: fake labels for untrained policies (protocol tests only)")
@@ -132,6 +145,7 @@ _FIELDS = {
     "sigma_sweep": "sigma_sweep_policies", "sigma_sensitivity": "sigma_sensitivity", "k_ablation": "k_ablation", "monitor_seed": "monitor_seed",
     "label_rule": "label_rule", "fixed_length": "fixed_length",
     "aggregate": "aggregate", "aggregate_ablation": "aggregate_ablation", "reduce_ablation": "reduce_ablation",
+    "target_ablation": "target_ablation", "noise_sigma": "noise_sigma",
 }
 
 

@@ -25,16 +25,24 @@ from typing import Any
 
 from ..calibration import min_calibration_rollouts
 from ..envs import SHIFTS
-from ..perturb.policy_types import DEFAULT_SIGMA_GRID, POLICY_TYPES
+from ..perturb.policy_types import DEFAULT_SIGMA_GRID, POLICY_TYPES, target_set_names
 from ..scoring import AGGREGATES, REDUCTIONS, check_option
 from ..seeds import BENCH_EVAL_SEED_BASE, BENCH_ID_SEED_BASE, SEEDS_PER_TASK
 
 #: the shifted evaluation sets, averaged in the main table (every shift of the env but ``none``)
 SHIFTED = tuple(s for s in SHIFTS if s != "none")
+#: the default methods (the main tables); every method a config may name is ``ALL_METHODS``
 METHODS = ("pfd", "sampling", "ace", "pca_kmeans", "rnd")
-METHOD_LABELS = {"pfd": "PFD", "sampling": "Sampling", "ace": "ACE", "pca_kmeans": "PCA-KMeans", "rnd": "RND"}
+#: methods scored only when named (``--methods pfd,activation_noise,...``): activation noise, the second
+#: perturbation family of issue 13 point 5 (`pfd_gym.monitors.ActivationNoise`)
+OPTIONAL_METHODS = ("activation_noise",)
+ALL_METHODS = METHODS + OPTIONAL_METHODS
+METHOD_LABELS = {"pfd": "PFD", "sampling": "Sampling", "ace": "ACE", "pca_kmeans": "PCA-KMeans", "rnd": "RND",
+                 "activation_noise": "ActNoise"}
 #: the methods whose u_t is a variance of K chunks, which ``reduce`` applies to (`pfd_gym.monitors.base.VarianceMonitor`)
-VARIANCE_METHODS = ("pfd", "sampling")
+VARIANCE_METHODS = ("pfd", "sampling", "activation_noise")
+#: the methods that perturb target layers, which ``target_ablation`` applies to
+TARGET_METHODS = ("pfd", "activation_noise")
 LABEL_RULES = ("env", "seed_parity")
 
 
@@ -94,6 +102,8 @@ class BenchConfig:
     aggregate: str = "padded_mean"  # how U_t is made from u_t (pfd_gym.scoring.AGGREGATES); the paper's by default
     aggregate_ablation: list[str] = field(default_factory=list)  # e.g. ["padded_mean", "mean", "max"]
     reduce_ablation: list[str] = field(default_factory=list)  # PFD / Sampling, e.g. ["mean", "normalized", "position"]
+    target_ablation: list[str] = field(default_factory=list)  # PFD's targets, e.g. ["preset", "expert", "vision", "all"]
+    noise_sigma: float | None = None  # activation noise's sigma (None: its DEFAULT_SIGMA); another scale than PFD's
     alpha: float = 0.05
     sigma: Any = "auto"  # "auto" (argmax of the in-distribution sweep), "preset" (the policy type's), a float, or {policy: ...}
     sigma_grid: dict[str, list[float]] | list[float] | None = None  # by policy type, or one for all; None: the policy type's (perturb.policy_types)
@@ -117,9 +127,9 @@ class BenchConfig:
         unknown = set(self.shifts) - set(SHIFTS)
         if unknown:
             raise ValueError(f"unknown shifts {sorted(unknown)}; valid: {', '.join(SHIFTS)}")
-        unknown = set(self.methods) - set(METHODS)
+        unknown = set(self.methods) - set(ALL_METHODS)
         if unknown:
-            raise ValueError(f"unknown methods {sorted(unknown)}; valid: {', '.join(METHODS)}")
+            raise ValueError(f"unknown methods {sorted(unknown)}; valid: {', '.join(ALL_METHODS)}")
         if "pfd" not in self.methods:
             raise ValueError("methods must include 'pfd'")
         if self.label_rule not in LABEL_RULES:
@@ -137,6 +147,10 @@ class BenchConfig:
             check_option("aggregate", value, AGGREGATES)
         for value in self.reduce_ablation:
             check_option("reduce", value, REDUCTIONS)
+        for value in self.target_ablation:
+            check_option("target_ablation", value, target_set_names())
+        if self.noise_sigma is not None and self.noise_sigma < 0:
+            raise ValueError(f"noise_sigma must be >= 0, got {self.noise_sigma}")
         for method in VARIANCE_METHODS:
             if "reduce" in self.monitor_options.get(method, {}):
                 check_option(f"monitor_options[{method!r}]['reduce']", self.monitor_options[method]["reduce"], REDUCTIONS)

@@ -122,7 +122,7 @@ class Bench:
 
     # ------------------------------------------------------------------ 3.-5. monitors
     def spec(self, run: PolicyRun, method: str, k: int | None = None, sigma: float | None = None,
-             reduce: str | None = None) -> dict:
+             reduce: str | None = None, targets: str | None = None) -> dict:
         cfg = self.config
         k = cfg.num_variants if k is None else k
         extra = dict(cfg.monitor_options.get(method, {}))
@@ -130,8 +130,18 @@ class Bench:
             extra["reduce"] = reduce
         if extra.get("reduce") == "mean":  # the default: the spec (and the files named by it) of a run without it
             del extra["reduce"]
+        if targets is not None:
+            extra["targets"] = targets
+        if extra.get("targets") in ("auto", "preset"):  # the default, as for reduce
+            del extra["targets"]
         if method == "pfd":
             return {"method": "pfd", "sigma": float(sigma), "num_variants": k, "rank": cfg.rank,
+                    "seed": cfg.monitor_seed, **extra}
+        if method == "activation_noise":
+            from ..perturb.activation import DEFAULT_SIGMA
+
+            noise = DEFAULT_SIGMA if cfg.noise_sigma is None else cfg.noise_sigma
+            return {"method": method, "sigma": float(extra.pop("sigma", noise)), "num_variants": k,
                     "seed": cfg.monitor_seed, **extra}
         if method in ("sampling", "ace"):
             return {"method": method, "num_samples": k, "seed": cfg.monitor_seed, **extra}
@@ -400,6 +410,8 @@ class Bench:
             result["aggregate_ablation"] = self.aggregate_ablation(run, main, shifted)
         if cfg.reduce_ablation:
             result["reduce_ablation"] = self.reduce_ablation(run, main, sigma, shifted)
+        if cfg.target_ablation and "pfd" in main:
+            result["target_ablation"] = self.target_ablation(run, main, sigma, shifted)
         if cfg.fixed_length and "pfd" in main:
             result["after_success"] = self.after_success(run, main["pfd"], shifts)
         if "pfd" in main:  # the figure's data, kept in the results with or without the figure
@@ -431,24 +443,56 @@ class Bench:
         return out
 
     def reduce_ablation(self, run: PolicyRun, main: dict[str, dict], sigma: float, shifts: list[str]) -> dict[str, dict]:
-        """PFD and Sampling re-scored with each ``reduce`` of ``config.reduce_ablation`` on the same recordings.
+        """PFD and Sampling (and activation noise) re-scored with each ``reduce`` of ``config.reduce_ablation``.
 
-        Per reduction and method: its spec, metrics per shift with intervals
-        (at ``config.aggregate``), their average and ``pvalue_vs_main``
-        against the main table's spec of that method.  ``"normalized"`` fits
-        the action spread on the reference set first.
+        On the same recordings; per reduction and method as :meth:`rescore`.
+        ``"normalized"`` fits the action spread on the reference set first.
         """
         from .config import VARIANCE_METHODS
+
+        specs = {(r, m): self.spec(run, m, sigma=sigma, reduce=r)
+                 for r in self.config.reduce_ablation for m in VARIANCE_METHODS if m in main}
+        return self.rescore(run, main, specs, shifts, f"reduce ablation {run.name}")
+
+    def target_ablation(self, run: PolicyRun, main: dict[str, dict], sigma: float, shifts: list[str]) -> dict[str, dict]:
+        """PFD (and activation noise) re-scored with each named target set of ``config.target_ablation``.
+
+        The sets are the policy type's (`pfd_gym.perturb.policy_types`); a
+        name the type does not define is left out (``config.target_ablation``
+        serves several policy types).  Same sigma, same recordings; per set
+        and method as :meth:`rescore`, plus ``targets``: the layers it selects.
+        """
+        from ..perturb.policy_types import POLICY_TYPES
+        from ..perturb.targets import resolve_targets
+        from .config import TARGET_METHODS
+
+        info = POLICY_TYPES.get(run.type)
+        names = [n for n in self.config.target_ablation if info is not None and n in info.target_set_names]
+        policy = load_policy(run.name).policy
+        layers = {n: resolve_targets(policy, n) for n in names}  # a pattern that matches nothing fails here
+        specs = {(n, m): self.spec(run, m, sigma=sigma, targets=n) for n in names for m in TARGET_METHODS if m in main}
+        out = self.rescore(run, main, specs, shifts, f"target ablation {run.name}")
+        for name, per_method in out.items():
+            for entry in per_method.values():
+                entry["targets"] = layers[name]
+        return out
+
+    def rescore(self, run: PolicyRun, main: dict[str, dict], specs: dict[tuple[str, str], dict],
+                shifts: list[str], desc: str) -> dict[str, dict]:
+        """Score ``specs`` ((setting, method) -> spec) on the recordings and compare each with the main table.
+
+        Per setting and method: its spec, metrics per shift with intervals (at
+        ``config.aggregate``), their average and ``pvalue_vs_main``, the
+        paired p-value of its matched AUROC above the main table's spec of that
+        method (None for the main spec itself).
+        """
         from .report import average
 
-        names = [m for m in VARIANCE_METHODS if m in main]
-        specs = {(m, r): self.spec(run, m, sigma=sigma, reduce=r) for r in self.config.reduce_ablation for m in names}
-        self.ensure_scores(run, [s for s in specs.values() if s not in main.values()], ["calibration", *shifts],
-                           f"reduce ablation {run.name}")
+        self.ensure_scores(run, [s for s in specs.values() if s not in main.values()], ["calibration", *shifts], desc)
         out: dict[str, dict] = {}
-        for (name, reduce), spec in specs.items():
+        for (setting, name), spec in specs.items():
             metrics = self.metrics(run, spec, shifts, intervals=True)
-            out.setdefault(reduce, {})[name] = {
+            out.setdefault(setting, {})[name] = {
                 "spec": spec, "metrics": metrics, "average": average(metrics, shifts),
                 "pvalue_vs_main": self.matched_pvalues(run, (spec, None), (main[name], None), shifts)}
         return out

@@ -10,6 +10,7 @@ detection times compete for bold and underline.
 from __future__ import annotations
 
 import math
+import re
 from typing import Any
 
 import numpy as np
@@ -205,16 +206,19 @@ def null_ranges(run: dict) -> str:
     return "95% range of the null control across its draws: " + "; ".join(parts) + "." if parts else ""
 
 
+def _with_ci(r: dict, key: str, ci: str = "_ci") -> str:
+    """``value [low, high]`` of ``r[key]`` and ``r[key + ci]``."""
+    lo, hi = r.get(f"{key}{ci}", [None, None])
+    return f"{_fmt(r.get(key))} [{_fmt(lo)}, {_fmt(hi)}]"
+
+
 def interval_table(run: dict, methods: list[str]) -> str:
     """Per method and shift: AUROC and matched AUROC with their 95% bootstrap intervals, and p(PFD > method)."""
     shifts = [s for s in run["shifts"]]
     header = ["method"] + [f"{s} {k}" for s in shifts for k in ("AUROC [95%]", "matched [95%]", "p(PFD > it)")]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
 
-    def ci(r, key):
-        lo, hi = r.get(f"{key}_ci", [None, None])
-        return f"{_fmt(r.get(key))} [{_fmt(lo)}, {_fmt(hi)}]"
-
+    ci = _with_ci
     beats = run.get("pfd_beats", {})
     for m in methods:
         if m not in run["methods"]:
@@ -338,6 +342,151 @@ def sensitivity_table(run: dict) -> str | None:
     return _table(header, rows, [None] + [True] * (len(shifts) + 1))
 
 
+# --------------------------------------------------------------------------- the score-option ablations
+def _ablation_table(run: dict, rows: list[tuple[str, dict, bool]], extra: tuple[str, Any] | None = None,
+                    p_label: str = "p(> main)") -> str:
+    """Rows = settings: per shift its matched AUROC with the 95% bootstrap interval and a paired p-value.
+
+    ``rows``: (label, entry, is_control); an entry holds ``metrics`` per shift,
+    ``average`` and, unless it is the main setting or a control,
+    ``pvalue_vs_main`` per shift.  A control has no bootstrap interval: the
+    *length* row shows its value, the *null* row its mean over the draws and,
+    in brackets, the 2.5 / 97.5 percentiles across draws.  ``extra``: (header,
+    function of the entry) for one more column after the label.
+    """
+    shifts = [s for s in run["shifts"] if any(s in e["metrics"] for _, e, _ in rows)]
+    header = ["setting"] + ([extra[0]] if extra else [])
+    header += [f"{s} {k}" for s in shifts for k in ("matched AUROC [95%]", p_label)] + ["Avg matched AUROC"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for label, entry, control in rows:
+        cells = [label] + ([extra[1](entry)] if extra else [])
+        for s in shifts:
+            r = entry["metrics"].get(s, {})
+            if not control:
+                cell = _with_ci(r, "matched_auroc")
+            elif "matched_auroc_range" in r:
+                cell = _with_ci(r, "matched_auroc", "_range")
+            else:
+                cell = _fmt(r.get("matched_auroc"))
+            p = (entry.get("pvalue_vs_main") or {}).get(s)
+            cells += [cell, "" if p is None else _fmt(p)]
+        cells.append(_fmt(entry.get("average", {}).get("matched_auroc")))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _control_rows(controls: dict, suffix: str = "") -> list[tuple[str, dict, bool]]:
+    return [(CONTROL_LABELS.get(name, name) + suffix, c, True) for name, c in controls.items()]
+
+
+def _main(entry: dict) -> str:
+    return " (main)" if entry.get("pvalue_vs_main") is None else ""
+
+
+def _setting_rows(ablation: dict, methods: list[str], label) -> list[tuple[str, dict, bool]]:
+    """One row per (method, setting) of a ``{setting: {method: entry}}`` ablation, methods in table order."""
+    return [(label(m, setting) + _main(per_method[m]), per_method[m], False)
+            for m in methods for setting, per_method in ablation.items() if m in per_method]
+
+
+def layer_summary(names: list[str]) -> str:
+    """Module names with their layer indices folded: ``a.layers.{1-3}.mlp.fc2, b.layers.{0}.linear2``."""
+    groups: dict[str, list[int]] = {}
+    for name in names:
+        match = re.search(r"\.(\d+)\.", name)
+        key = name if not match else name[:match.start()] + ".{}." + name[match.end():]
+        groups.setdefault(key, []).extend([int(match.group(1))] if match else [])
+    parts = []
+    for key, idx in groups.items():
+        if not idx:
+            parts.append(f"`{key}`")
+            continue
+        idx = sorted(set(idx))
+        text = f"{idx[0]}-{idx[-1]}" if len(idx) > 2 and idx == list(range(idx[0], idx[-1] + 1)) else \
+            ",".join(map(str, idx))
+        parts.append("`" + key.replace("{}", "{" + text + "}") + "`")
+    return ", ".join(parts)
+
+
+def target_table(run: dict, methods: list[str]) -> str | None:
+    """Issue 13 point 2: PFD (and activation noise) with each named target set, same sigma and recordings."""
+    ablation = run.get("target_ablation")
+    if not ablation:
+        return None
+    rows = _setting_rows(ablation, methods, lambda m, t: f"{METHOD_LABELS.get(m, m)}, {t}")
+    rows += _control_rows(run.get("controls", {}))
+    table = _ablation_table(run, rows, ("layers", lambda e: str(len(e["targets"])) if "targets" in e else ""))
+    sets = {t: next(iter(per.values()))["targets"] for t, per in ablation.items()}
+    return table + "\n\n" + "; ".join(f"{t}: {layer_summary(names)}" for t, names in sets.items()) + "."
+
+
+def reduce_table(run: dict, methods: list[str]) -> str | None:
+    """Issue 13 point 3: the variance-based methods with each reduction of their K chunks' variance."""
+    ablation = run.get("reduce_ablation")
+    if not ablation:
+        return None
+    rows = _setting_rows(ablation, methods, lambda m, r: f"{METHOD_LABELS.get(m, m)}, reduce={r}")
+    return _ablation_table(run, rows + _control_rows(run.get("controls", {})))
+
+
+def aggregate_table(run: dict, methods: list[str]) -> str | None:
+    """Issue 13 point 4: every method and both controls under each aggregation of u_t over the window."""
+    ablation = run.get("aggregate_ablation")
+    if not ablation:
+        return None
+    per_setting = {agg: entry["methods"] for agg, entry in ablation.items()}
+    rows = _setting_rows(per_setting, methods, lambda m, a: f"{METHOD_LABELS.get(m, m)}, {a}")
+    for agg, entry in ablation.items():
+        rows += _control_rows(entry["controls"], f", {agg}")
+    return _ablation_table(run, rows)
+
+
+def family_table(run: dict) -> str | None:
+    """Issue 13 point 5: the two perturbation families on the same rollouts, with p(PFD > activation noise)."""
+    if "activation_noise" not in run["methods"]:
+        return None
+    beats = run.get("pfd_beats", {}).get("activation_noise", {})
+    rows = []
+    for m, what in (("pfd", "low-rank weights"), ("activation_noise", "activation noise")):
+        entry = run["methods"][m]
+        sigma = entry["spec"].get("sigma")
+        rows.append((f"{METHOD_LABELS[m]} ({what}, sigma {sigma:g})",
+                     {**entry, "pvalue_vs_main": beats if m == "activation_noise" else None}, False))
+    rows += _control_rows(run.get("controls", {}))
+    return _ablation_table(run, rows, p_label="p(PFD > it)")
+
+
+def ablation_sections(run: dict, methods: list[str], cfg: dict) -> list[str]:
+    """The Markdown of every ablation section a run has (none for a run without them)."""
+    note = ("Shifted sets only, on the rollouts of the main tables. Matched AUROC with its 95% bootstrap interval "
+            f"({cfg.get('n_boot', 1000)} resamples); p(> main): one-sided paired bootstrap p-value of this "
+            "setting's matched AUROC above the main setting's, same method (small: this setting is higher); "
+            "(main): the setting of the main tables. Control rows: *length* as in the main table, *null* its "
+            "mean over the draws with the 2.5-97.5% range across draws in brackets; never ranked.")
+    out = []
+    t = target_table(run, methods)
+    if t:
+        out += ["### Where to perturb: other target sets (same sigma, same recordings)", "",
+                note + " Target sets are the policy type's (`pfd_gym.perturb.policy_types`); layers: the number "
+                "of nn.Linear modules perturbed.", "", t, ""]
+    t = reduce_table(run, methods)
+    if t:
+        out += ["### What to compare: reductions of the variants' variance (same recordings)", "", note, "", t, ""]
+    t = aggregate_table(run, methods)
+    if t:
+        out += ["### How to aggregate over time: U_t under other aggregations (from the stored raw scores)", "",
+                note + " The controls go through each aggregation too.", "", t, ""]
+    t = family_table(run)
+    if t:
+        out += ["### The perturbation family: low-rank weights (PFD) against activation noise (same rollouts)", "",
+                "Both monitors at the same K with the same generation noise on the same recorded inferences; "
+                "their sigmas are different scales (PFD: of the low-rank weight path; activation noise: relative "
+                "to each token's activation RMS). p(PFD > it): one-sided paired bootstrap p-value of PFD's matched "
+                "AUROC above activation noise's (small: PFD's is higher). Control rows as in the main table; "
+                "*null* with the 2.5-97.5% range of its draws in brackets.", "", t, ""]
+    return out
+
+
 def paper_table(results: dict, methods: list[str]) -> str:
     """Our averages per policy beside the paper's own (LIBERO-PRO, pi0.5) -- theirs, clearly labelled."""
     runs = list(results["policies"].items())
@@ -435,6 +584,7 @@ def markdown(results: dict, command: str | None = None) -> str:
         if t:
             out += ["### Sensitivity: PFD's AUROC on the shifted sets against sigma (reported, never used to "
                     "choose sigma)", "", t, ""]
+        out += ablation_sections(run, methods, cfg)
     out += ["## Beside the paper's own numbers", "",
             f"Averages over the shifts. The paper's columns are **theirs** ({PAPER['setting']}), not a run of "
             "this benchmark: another simulator, other tasks, a 3B-parameter policy.", "",
