@@ -7,15 +7,13 @@ from torch import nn
 
 from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed
 from ..perturb.policy_types import known_type
-from ..perturb.targets import resolve_targets
 from ..scoring import POSITION_DIMS
-from .base import VarianceMonitor
-from .passes import Pass, repeat_noise, split_passes, variant_groups
+from .variants import MODES, PerturbedVariants
 
-MODES = ("batched", "sequential")
+__all__ = ["MODES", "PFD"]
 
 
-class PFD(VarianceMonitor):
+class PFD(PerturbedVariants):
     """K local variants of a policy by random low-rank weight perturbations.
 
     Variant 0 is the base policy; variants 1..K-1 add
@@ -65,7 +63,6 @@ class PFD(VarianceMonitor):
     """
 
     name = "pfd"
-    calibration_exempt = ("seed", "mode", "exact_base", "batch_dim")
 
     def __init__(
         self,
@@ -83,40 +80,16 @@ class PFD(VarianceMonitor):
     ):
         super().__init__(policy)
         self._set_reduce(reduce, position_dims)
-        if num_variants < 2:
-            raise ValueError(f"num_variants must be >= 2 (variant 0 plus at least one perturbed), got {num_variants}")
         if rank < 1:
             raise ValueError(f"rank must be >= 1, got {rank}")
-        if mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {mode!r}")
-        preset = known_type(policy)
         if sigma is None:
+            preset = known_type(policy)
             if preset is None:
                 raise ValueError("sigma is required for a policy without a preset")
             sigma = preset.sigma
-        if sigma < 0:
-            raise ValueError(f"sigma must be >= 0, got {sigma}")
-        self.sigma = float(sigma)
         self.rank = int(rank)
-        self.num_variants = int(num_variants)
-        self.targets = targets
-        self.seed = int(seed)
-        self.mode = mode
-        self.batch_dim = batch_dim
-        self.exact_base = bool(exact_base)
-        #: the nn.Linear modules perturbed, resolved from ``targets``
-        self.target_names = resolve_targets(policy, targets)
-        # The batch axis is a property of each layer, not of how it was selected: the policy type's
-        # layouts hold for explicit names too; the hooks check the size at every call.
-        self.batch_dims = {
-            name: int(batch_dim) if batch_dim is not None else (preset.batch_dim(name) if preset else 0)
-            for name in self.target_names
-        }
+        self._set_variants(sigma, num_variants, targets, seed, mode, batch_dim, exact_base)
         self._factors: dict[str, LowRankFactors] | None = None
-
-    def settings(self):
-        # The resolved names, so that "auto" and the same names given explicitly calibrate alike.
-        return {**super().settings(), "targets": list(self.target_names)}
 
     def _resize_entries(self, num_entries: int) -> None:
         modules = dict(self.policy.named_modules())
@@ -141,56 +114,10 @@ class PFD(VarianceMonitor):
         """Bytes of the factors, the only memory the perturbation holds (one copy)."""
         return sum(f.nbytes for f in (self._factors or {}).values())
 
-    @property
-    def defers_score(self) -> bool:
-        """Whether :meth:`predict_split` returns the chunk before the perturbed variants run."""
-        return self.mode == "sequential" or self.exact_base
+    def _variant_context(self, batch_size: int):
+        factors = self._factors  # this inference's: a later reset does not change a pending score
 
-    @torch.no_grad()
-    def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
-        """Run all K variants; return (variant 0's chunk (B, H, d), u_t (B,))."""
-        chunk, score = self.predict_split(batch, noise)
-        return chunk, score()
+        def context(variants: range):
+            return perturbed(self.policy, factors, variants, batch_dim=self.batch_dims, rows=len(variants) * batch_size)
 
-    @torch.no_grad()
-    def predict_split(self, batch: dict, noise: torch.Tensor | None = None):
-        """(variant 0's chunk (B, H, d), a callable that runs the perturbed variants and returns u_t (B,)).
-
-        The chunk is computed here, as the unmonitored policy computes it; the
-        callable may run in another thread while the chunk executes (that is
-        what `AsyncMonitor` does).  The synchronous :meth:`predict` calls the
-        same two pieces one after the other, so both give the same u_t.
-        """
-        self._check_ready()
-        first, rest = self._split_variants(batch, noise)
-
-        def score() -> torch.Tensor:
-            return self.variance_score(torch.cat([first, rest()]))
-
-        return first[0], score
-
-    @torch.no_grad()
-    def variant_chunks(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:
-        """The K variants' chunks, shape (K, B, H, d), all on the same noise."""
-        first, rest = self._split_variants(batch, noise)
-        return torch.cat([first, rest()])
-
-    def _split_variants(self, batch: dict, noise: torch.Tensor | None):
-        B = self._check_entries(batch)
-        if noise is None:
-            device = next(self.policy.parameters()).device
-            noise = self.adapter.sample_noise(B, device)
-        elif noise.shape[0] != B:
-            raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
-        factors = self._factors
-        passes = [
-            Pass(
-                copies=len(v),
-                noise=repeat_noise(noise, len(v)),
-                context=lambda v=v: perturbed(
-                    self.policy, factors, v, batch_dim=self.batch_dims, rows=len(v) * B
-                ),
-            )
-            for v in variant_groups(self.num_variants, self.mode, self.exact_base)
-        ]
-        return split_passes(self.adapter, batch, passes, self.adapter.can_share_prefix(self.target_names))
+        return context
