@@ -290,6 +290,48 @@ class VarianceMonitor(Monitor):
         """u_t (B,) of K chunks (K, B, H, d) under this monitor's ``reduce``."""
         return chunk_variance(chunks.float(), self.reduce, getattr(self, "action_spread_", None), self.position_dims)
 
+    def score(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
+        """u_t (B,) of the K chunks (K, B, H, d) of ``batch``; subclasses may score them otherwise (ACE)."""
+        return self.variance_score(chunks)
+
+    @torch.no_grad()
+    def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
+        """Run all K chunks; return (chunk 0, the executed one, (B, H, d); u_t (B,))."""
+        chunk, score = self.predict_split(batch, noise)
+        return chunk, score()
+
+    @torch.no_grad()
+    def predict_split(self, batch: dict, noise: torch.Tensor | None = None):
+        """(chunk 0 (B, H, d), a callable that runs the other K - 1 and returns u_t (B,)).
+
+        Chunk 0 is computed here, as the unmonitored policy computes it; the
+        callable may run in another thread while the chunk executes (that is
+        what `AsyncMonitor` does).  What the other chunks draw is drawn here,
+        in call order, so the score is the same wherever it runs; the
+        synchronous :meth:`predict` calls the same two pieces one after the
+        other, so both give the same u_t.
+        """
+        self._check_ready()
+        first, rest = self._split(batch, noise)
+
+        def score() -> torch.Tensor:
+            return self.score(torch.cat([first, rest()]), batch)
+
+        return first[0], score
+
+    def _split(self, batch: dict, noise: torch.Tensor | None):
+        """(chunk 0 as (1, B, H, d), a callable returning the other K - 1 chunks (K - 1, B, H, d))."""
+        raise NotImplementedError
+
+    def _entry_noise(self, batch: dict, noise: torch.Tensor | None) -> tuple[int, torch.Tensor]:
+        """(B, z0 (B, H, D)): ``noise`` checked against the batch, or drawn as the unmonitored policy draws it."""
+        B = self._check_entries(batch)
+        if noise is None:
+            noise = self.adapter.sample_noise(B, next(self.policy.parameters()).device)
+        elif noise.shape[0] != B:
+            raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
+        return B, noise
+
 
 def _jsonable(value):
     if isinstance(value, tuple | list):

@@ -72,15 +72,11 @@ class Sampling(VarianceMonitor):
 
     def sample_chunks(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The K samples' chunks, (K, B, H, d); sample 0 on ``noise`` (or the policy's own z0)."""
-        first, rest = self._split_samples(batch, noise)
+        first, rest = self._split(batch, noise)
         return torch.cat([first, rest()])
 
-    def _split_samples(self, batch: dict, noise: torch.Tensor | None):
-        B = self._check_entries(batch)
-        if noise is None:
-            noise = self.adapter.sample_noise(B, next(self.policy.parameters()).device)
-        elif noise.shape[0] != B:
-            raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
+    def _split(self, batch: dict, noise: torch.Tensor | None):
+        B, noise = self._entry_noise(batch, noise)
         extra = self.extra_noise(noise)  # drawn here, in call order, whichever thread runs the samples
         K = self.num_samples
         if self.mode == "sequential":
@@ -91,22 +87,3 @@ class Sampling(VarianceMonitor):
 
     #: sample 0 (the executed chunk) always runs alone, before the other samples
     defers_score = True
-
-    @torch.no_grad()
-    def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
-        chunk, score = self.predict_split(batch, noise)
-        return chunk, score()
-
-    @torch.no_grad()
-    def predict_split(self, batch: dict, noise: torch.Tensor | None = None):
-        """(sample 0's chunk, a callable that draws the other samples and returns u_t): see `PFD.predict_split`."""
-        self._check_ready()
-        first, rest = self._split_samples(batch, noise)
-
-        def score() -> torch.Tensor:
-            return self.score(torch.cat([first, rest()]), batch)
-
-        return first[0], score
-
-    def score(self, chunks: torch.Tensor, batch: dict) -> torch.Tensor:
-        return self.variance_score(chunks)

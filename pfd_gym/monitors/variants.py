@@ -64,46 +64,17 @@ class PerturbedVariants(VarianceMonitor):
         return self.mode == "sequential" or self.exact_base
 
     @torch.no_grad()
-    def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
-        """Run all K variants; return (variant 0's chunk (B, H, d), u_t (B,))."""
-        chunk, score = self.predict_split(batch, noise)
-        return chunk, score()
-
-    @torch.no_grad()
-    def predict_split(self, batch: dict, noise: torch.Tensor | None = None):
-        """(variant 0's chunk (B, H, d), a callable that runs the perturbed variants and returns u_t (B,)).
-
-        The chunk is computed here, as the unmonitored policy computes it; the
-        callable may run in another thread while the chunk executes (that is
-        what `AsyncMonitor` does).  What the perturbation of this inference
-        draws is drawn here, in call order, so the score is the same wherever
-        it runs; the synchronous :meth:`predict` calls the same two pieces one
-        after the other, so both give the same u_t.
-        """
-        self._check_ready()
-        first, rest = self._split_variants(batch, noise)
-
-        def score() -> torch.Tensor:
-            return self.variance_score(torch.cat([first, rest()]))
-
-        return first[0], score
-
-    @torch.no_grad()
     def variant_chunks(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:
         """The K variants' chunks, shape (K, B, H, d), all on the same generation noise (one inference)."""
-        first, rest = self._split_variants(batch, noise)
+        first, rest = self._split(batch, noise)
         return torch.cat([first, rest()])
 
     def _variant_context(self, batch_size: int) -> Callable[[range], AbstractContextManager]:
         """For one inference at batch ``batch_size``: variants -> the context that perturbs them in a pass."""
         raise NotImplementedError
 
-    def _split_variants(self, batch: dict, noise: torch.Tensor | None):
-        B = self._check_entries(batch)
-        if noise is None:
-            noise = self.adapter.sample_noise(B, next(self.policy.parameters()).device)
-        elif noise.shape[0] != B:
-            raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
+    def _split(self, batch: dict, noise: torch.Tensor | None):
+        B, noise = self._entry_noise(batch, noise)
         context = self._variant_context(B)
         passes = [
             Pass(copies=len(v), noise=repeat_noise(noise, len(v)), context=lambda v=v: context(v))
