@@ -27,14 +27,19 @@ def _policy_batch(pre, obs) -> dict:
     return {k: v for k, v in pre(obs).items() if k.startswith("observation") or k == "task"}
 
 
-@pytest.fixture(scope="session")
-def smolvla():
-    """A tiny random-weight SmolVLA (real lerobot class) and a pre-processed batch of 2."""
+def tiny_smolvla(batch: int) -> tuple:
+    """A tiny random-weight SmolVLA (real lerobot class, seed 0) and a pre-processed batch of ``batch``."""
     torch.manual_seed(0)
     config = tiny_smolvla_config()
     policy = make_policy_from_config(config)
     pre, _ = make_processors(config)
-    return policy, _policy_batch(pre, _observation(2))
+    return policy, _policy_batch(pre, _observation(batch))
+
+
+@pytest.fixture(scope="session")
+def smolvla():
+    """A tiny random-weight SmolVLA (real lerobot class) and a pre-processed batch of 2."""
+    return tiny_smolvla(2)
 
 
 @pytest.fixture(scope="session")

@@ -19,7 +19,7 @@ import pytest
 import torch
 
 import pfd_gym.envs  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
-from conftest import _observation, _policy_batch, assert_same_weights, hook_count, raising_inside, snapshot
+from conftest import _policy_batch, assert_same_weights, hook_count, raising_inside, snapshot, tiny_smolvla
 from pfd_gym.data import columns as C
 from pfd_gym.scoring import sliding_window
 
@@ -32,16 +32,11 @@ def rtc_policy():
     """The tiny SmolVLA with lerobot's RTC processor on (as build_rollout_context sets it), one observation."""
     from lerobot.policies.rtc.configuration_rtc import RTCConfig
 
-    from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config
-
-    torch.manual_seed(0)
-    config = tiny_smolvla_config()
-    policy = make_policy_from_config(config)
-    pre, _ = make_processors(config)
+    policy, batch = tiny_smolvla(1)
     policy.config.rtc_config = RTCConfig()
     policy.init_rtc_processor()
     policy.eval()
-    return policy, _policy_batch(pre, _observation(1))
+    return policy, batch
 
 
 def guidance_for(policy, delay=2, seed=1):
@@ -136,7 +131,7 @@ def test_pi_under_rtc_executes_rtcs_chunk_and_every_variant_is_guided(kind):
     g = torch.Generator().manual_seed(1)
     obs = {"observation.image": torch.rand(1, 3, 32, 32, generator=g),
            "observation.state": torch.rand(1, 4, generator=g) * 2 - 1, "task": ["open the drawer"]}
-    batch = {k: v for k, v in pre(obs).items() if k.startswith("observation") or k == "task"}
+    batch = _policy_batch(pre, obs)
     prev = torch.randn(policy.config.rtc_config.execution_horizon, policy.config.action_feature.shape[0], generator=g)
     guidance = {"inference_delay": 1, "prev_chunk_left_over": prev}
     torch.manual_seed(3)
