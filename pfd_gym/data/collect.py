@@ -222,14 +222,8 @@ def run_episode(
         if terminated or truncated:
             break
     summary = info[f"{name}_episode"]
-    if handed_at is not None:
-        reason = "hand-over"
-    elif success:
-        reason = "success"
-    elif info.get(f"{name}_terminated"):
-        reason = "alarm"
-    else:
-        reason = "timeout"
+    # the order every recorder uses (columns.end_reason): an alarm that ended the episode on its success step wins
+    reason = C.end_reason(alarm=bool(info.get(f"{name}_terminated")), handover=handed_at is not None, success=success)
     episode = CollectedEpisode(
         episode_index=-1,
         task=task,
