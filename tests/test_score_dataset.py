@@ -124,6 +124,50 @@ def test_bad_input_gets_a_clear_error(images, loaded, tmp_path):
         score(tmp_path, loaded)
 
 
+def _under_env_keys(root, out):
+    """The dataset at `root` rewritten under the env's own keys (``pixels`` HWC uint8, ``agent_pos``), the names
+    ``lerobot-eval --eval.recording=true`` stores for metaworld_shift; the episode seed column is kept."""
+    from lerobot.datasets import LeRobotDataset
+
+    source = load(root)
+    feats = source.meta.features
+    features = {
+        "pixels": {**feats["observation.image"], "names": ["height", "width", "channel"]},
+        "agent_pos": feats["observation.state"],
+        **{k: feats[k] for k in ("action", "next.reward", "next.success", "next.done", C.EPISODE_SEED)},
+    }
+    ds = LeRobotDataset.create(repo_id="local/eval_recording", fps=source.meta.fps, features=features, root=out,
+                               use_videos=False)
+    for e in range(source.meta.total_episodes):
+        meta = source.meta.episodes[e]
+        for i in range(int(meta["dataset_from_index"]), int(meta["dataset_to_index"])):
+            item = source[i]
+            # PNG of uint8 frames decodes to k / 255: back to the env's uint8 exactly
+            pixels = (item["observation.image"] * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()
+            ds.add_frame({"pixels": pixels, "agent_pos": item["observation.state"].numpy(),
+                          **{k: item[k].numpy().reshape(features[k]["shape"]) for k in features
+                             if k not in ("pixels", "agent_pos")},
+                          "task": item["task"]})
+        ds.save_episode()
+    ds.finalize()
+    return out
+
+
+def test_a_recording_under_the_envs_own_keys_is_scored_through_rename_map(images, loaded, tmp_path):
+    from pfd_gym.data.score_dataset import METAWORLD_SHIFT_RENAME_MAP
+
+    root, live = images
+    raw = _under_env_keys(root, tmp_path / "raw")
+    with pytest.raises(ValueError, match=r"lacks the policy's input features .*'agent_pos', 'pixels'.*--rename_map"):
+        score(raw, loaded)
+    with pytest.raises(ValueError, match=r"rename_map names keys the dataset does not have: \['image'\]"):
+        score(raw, loaded, rename_map={"image": "observation.image"})
+    result = score(raw, loaded, rename_map=METAWORLD_SHIFT_RENAME_MAP, monitor=OPTIONS)
+    # the same frames, seeds, monitor and noise as the live run: the same scores, bitwise
+    assert [e["raw_score_trace"] for e in result["episodes"]] == [e.raw_score_trace for e in live.episodes]
+    assert result["live_agreement"] is None  # no score columns in it
+
+
 def test_cli(images, tmp_path, capsys):
     """pfd-score-dataset with lerobot-style --dataset.root / --policy.path (another policy: it only has to run)."""
     out = tmp_path / "cli"

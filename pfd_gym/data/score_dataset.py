@@ -28,6 +28,10 @@ Writes, under ``--output-dir``:
   episodes' U_max (split conformal, `CalibrationRecord.from_scores`, as
   ``lerobot-eval --monitor.calibrate`` makes it).
 
+A dataset that stores the policy's inputs under other names (a ``lerobot-eval
+--eval.recording=true`` recording keeps the env's own keys) takes lerobot's
+``--rename_map`` (dataset key -> policy input).
+
 An episode is successful when one of its frames has ``next.success`` and none
 is an intervention; a dataset of pfd-record's expert demonstrations (which
 keeps successful episodes only) counts every episode successful.
@@ -89,20 +93,39 @@ def open_dataset(root: str | Path, repo_id: str | None = None):
     return LeRobotDataset(repo_id or f"local/{root.name}", root=root)
 
 
-def check_compatible(dataset, policy) -> None:
-    """Refuse a dataset the policy cannot be replayed on: missing inputs, other shapes, other action dimension."""
+#: what ``lerobot-eval --eval.recording=true`` stores for pfd-gym's ``metaworld_shift`` env (the env
+#: config's ``features`` keys) against the policy's names (its ``features_map``)
+METAWORLD_SHIFT_RENAME_MAP = {"pixels": "observation.image", "agent_pos": "observation.state"}
+
+
+def input_sources(dataset, policy, rename_map: dict[str, str] | None = None) -> dict[str, str]:
+    """Per input feature of the policy, the dataset key holding it (``rename_map``: dataset key -> policy key).
+
+    Refuses a dataset the policy cannot be replayed on: missing inputs, other shapes, other action dimension.
+    """
+    rename_map = dict(rename_map or {})
     features = dataset.meta.features
+    unknown = sorted(k for k in rename_map if k not in features)
+    if unknown:
+        raise ValueError(f"rename_map names keys the dataset does not have: {unknown}; it has {sorted(features)}")
+    sources = {rename_map.get(k, k): k for k in features}
     config = policy.config
-    missing = [k for k in config.input_features if k not in features]
+    missing = [k for k in config.input_features if k not in sources]
     if missing:
-        raise ValueError(
-            f"the dataset lacks the policy's input features {missing}; it has "
-            f"{sorted(k for k in features if k.startswith('observation'))}"
-        )
+        from lerobot.utils.constants import DEFAULT_FEATURES
+
+        have = sorted(k for k in features if k not in DEFAULT_FEATURES and k != C.INTERVENTION
+                      and not k.startswith(("action", "next.", "pfd.")))
+        hint = "; where it stores them under other names, pass --rename_map '{\"<dataset key>\": \"<policy input>\"}'"
+        if set(METAWORLD_SHIFT_RENAME_MAP) & set(features):
+            hint += (f" (a lerobot-eval --eval.recording=true recording of metaworld_shift stores the env's own keys: "
+                     f"--rename_map '{json.dumps(METAWORLD_SHIFT_RENAME_MAP)}')")
+        raise ValueError(f"the dataset lacks the policy's input features {missing}; it has {have}{hint}")
     for key, ft in config.input_features.items():
         want = tuple(ft.shape)
-        have = tuple(features[key]["shape"])
-        if features[key]["dtype"] in ("image", "video"):
+        stored = features[sources[key]]
+        have = tuple(stored["shape"])
+        if stored["dtype"] in ("image", "video"):
             have = (have[2], have[0], have[1]) if len(have) == 3 else have  # (H, W, C) -> (C, H, W)
         if want != have:
             raise ValueError(f"the policy takes {key} of shape {want}, the dataset stores {have}")
@@ -114,6 +137,7 @@ def check_compatible(dataset, policy) -> None:
             f"the policy's action dimension {tuple(action.shape)} does not match the dataset's "
             f"{tuple(features['action']['shape'])}: it was recorded with another robot or action space"
         )
+    return {k: sources[k] for k in config.input_features}
 
 
 def _read_info(root: Path, name: str) -> dict:
@@ -152,18 +176,19 @@ def episode_success(dataset, from_all_successful: bool = False) -> list[bool | N
 
 @torch.no_grad()
 def replay_episode(dataset, loaded, monitor, episode_index: int, *, seed: int, window: int,
-                   intervention: np.ndarray | None = None):
+                   intervention: np.ndarray | None = None, sources: dict[str, str] | None = None):
     """Score one episode: (EpisodeScores, its per-frame columns ``raw``, ``score``, ``inference``).
 
     One inference on the first frame and every ``n_action_steps`` policy
     frames after it; ``intervention`` (per dataset frame) marks frames that
     are skipped, after which the next policy frame starts a new chunk.
+    ``sources`` maps each policy input to the dataset key holding it (`input_sources`; default: the same name).
     """
     meta = dataset.meta.episodes[episode_index]
     start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
     length = stop - start
     n = int(loaded.policy.config.n_action_steps)
-    keys = list(loaded.policy.config.input_features)
+    sources = sources or {k: k for k in loaded.policy.config.input_features}
     monitor.reset(seed=int(seed), num_entries=1)
     loaded.policy.eval()
     win = RunningWindow(window)
@@ -179,7 +204,7 @@ def replay_episode(dataset, loaded, monitor, episode_index: int, *, seed: int, w
             if queue == 0:
                 item = dataset[start + f]
                 task = item.get("task", task)
-                batch = {k: item[k][None] for k in keys}
+                batch = {k: item[source][None] for k, source in sources.items()}
                 if task is not None:
                     batch["task"] = [task]
                 batch = policy_inputs(loaded.preprocessor(batch))
@@ -297,6 +322,7 @@ def score_dataset(
     top: int = 5,
     all_successful: bool | None = None,
     repo_id: str | None = None,
+    rename_map: dict[str, str] | None = None,
     overwrite: bool = False,
     progress: bool = True,
 ) -> dict[str, Any]:
@@ -307,6 +333,8 @@ def score_dataset(
     `CalibrationRecord` or a path to one (checked against monitor and
     weights); None uses the record `calibrate` makes, if any, else no alarm.
     `output_dir`: None writes no dataset copy (tables and traces are returned only).
+    `rename_map`: dataset key -> policy input name, lerobot's ``rename_map`` (e.g.
+    `METAWORLD_SHIFT_RENAME_MAP` for a ``lerobot-eval --eval.recording=true`` recording).
     """
     from tqdm import tqdm
 
@@ -316,7 +344,7 @@ def score_dataset(
     root = Path(root).expanduser()
     dataset = open_dataset(root, repo_id)
     loaded = load_policy(policy)
-    check_compatible(dataset, loaded.policy)
+    sources = input_sources(dataset, loaded.policy, rename_map)
     collected = _read_info(root, COLLECT_INFO)
     if monitor is None:
         monitor = MonitorOptions(**collected["monitor"]) if collected.get("monitor") else MonitorOptions()
@@ -344,7 +372,8 @@ def score_dataset(
         meta = dataset.meta.episodes[e]
         start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
         seed = int(seeds_col[start]) if seeds_col is not None else e
-        scored, cols = replay_episode(dataset, loaded, mon, e, seed=seed, window=window, intervention=intervention)
+        scored, cols = replay_episode(dataset, loaded, mon, e, seed=seed, window=window, intervention=intervention,
+                                     sources=sources)
         scored.success = successes[e]
         scored.end_reason = None if reasons_col is None else str(reasons_col[start])
         for key, value in cols.items():
@@ -465,6 +494,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rank", type=int, default=None)
     parser.add_argument("--monitor-seed", type=int, default=None)
     parser.add_argument("--window", type=int, default=None)
+    parser.add_argument("--rename_map", type=json.loads, default=None,
+                        help="JSON dict, dataset key -> policy input (lerobot's option), e.g. for a lerobot-eval "
+                             f"recording of metaworld_shift: '{json.dumps(METAWORLD_SHIFT_RENAME_MAP)}'")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message="Constant")
@@ -488,6 +520,7 @@ def main(argv: list[str] | None = None) -> None:
         top=args.top,
         all_successful=True if args.all_successful else None,
         repo_id=args.repo_id,
+        rename_map=args.rename_map,
         overwrite=args.overwrite,
     )
     print((output_dir / TABLE_FILE).read_text())
