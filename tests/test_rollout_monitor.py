@@ -209,6 +209,29 @@ def test_async_scores_equal_sync_scores_and_the_actions_stay_the_policys(checkpo
     print(f"async: frames whose score was still computing: {int((lag > 0).sum())} of {STEPS}")
 
 
+@pytest.mark.slow
+def test_a_resumed_dataset_continues_the_episode_numbers_and_keeps_the_earlier_record(checkpoint, tmp_path):
+    """lerobot-rollout --resume=true appends to a monitored dataset: the next episode is monitor episode 1 (its
+    own factors), its columns are the monitor's, and pfd_rollout.json keeps episode 0 with a record per run."""
+    run_rollout(checkpoint, tmp_path, *EPISODIC, "--monitor", "pfd")
+    first = load(tmp_path)[2]
+    run_rollout(checkpoint, tmp_path, *EPISODIC, "--monitor", "pfd", "--resume=true")
+    ds, _, record = load(tmp_path)
+    assert ds.num_episodes == 2 and ds.num_frames == 2 * STEPS
+    assert column(ds, C.EPISODE_SEED) == [0] * STEPS + [1] * STEPS
+    assert [e["episode_index"] for e in record["episodes"]] == [0, 1]
+    assert record["episodes"][0] == first["episodes"][0]
+    assert [r["first_episode"] for r in record["runs"]] == [0, 1]
+    assert record["runs"][0]["settings"] == record["runs"][1]["settings"] == first["settings"]
+    raw = np.array(column(ds, C.raw_score_column()))
+    inference = np.array(column(ds, C.inference_column()))
+    for e, episode in enumerate(record["episodes"]):
+        rows = slice(e * STEPS, (e + 1) * STEPS)
+        np.testing.assert_allclose(raw[rows], np.array(episode["raw_score_trace"])[inference[rows] - 1], rtol=1e-6)
+    # another episode's factors: the second episode's scores are not the first's
+    assert record["episodes"][1]["raw_score_trace"] != record["episodes"][0]["raw_score_trace"]
+
+
 def test_without_monitor_the_plugin_hooks_nothing(monkeypatch):
     import lerobot.rollout
     import lerobot.rollout.context

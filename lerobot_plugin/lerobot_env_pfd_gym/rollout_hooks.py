@@ -152,6 +152,7 @@ class RolloutMonitor:
         self.strategy, self.strategy_type = strategy, strategy_type
         self.dataset = dataset = ctx.data.dataset
         self.dataset_root = Path(dataset.root)
+        self._first_episode = int(dataset.num_episodes)  # > 0 under lerobot-rollout --resume=true
         missing = [k for k in self.extra_features() if k not in dataset.features]
         if missing:
             raise ValueError(f"--monitor: the dataset lacks the score columns {missing} (a resumed dataset "
@@ -342,7 +343,7 @@ class RolloutMonitor:
     def write_record(self) -> None:
         if self.dataset_root is None:
             return
-        record = {
+        run = {
             "monitor": self.name,
             "settings": self.session.settings(),
             "threshold": None if math.isinf(self.threshold) else self.threshold,
@@ -353,9 +354,16 @@ class RolloutMonitor:
             "inference": self.session.inference or {"type": self.engine},
             # rtc: inferences in flight when an episode ended, computed with its factors and not counted after it
             "stale_inferences": getattr(self.tap, "stale", 0) if self.tap is not None else self._stale,
-            "episodes": self.episodes,
         }
         path = self.dataset_root / RECORD_NAME
+        # a resumed dataset keeps the record of the runs before this one (their episodes precede its first)
+        runs, earlier = [], []
+        if self._first_episode and path.is_file():
+            old = json.loads(path.read_text())
+            runs = [r for r in old.get("runs") or [{k: old.get(k) for k in run} | {"first_episode": 0}]
+                    if r["first_episode"] < self._first_episode]
+            earlier = [e for e in old.get("episodes", []) if e["episode_index"] < self._first_episode]
+        record = {**run, "runs": runs + [run | {"first_episode": self._first_episode}], "episodes": earlier + self.episodes}
         path.write_text(json.dumps(to_jsonable(record), indent=1))
 
 
