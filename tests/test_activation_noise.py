@@ -268,8 +268,6 @@ def test_factory_settings_and_errors(smolvla, act):
         ActivationNoise(policy, sigma=-1)
     with pytest.raises(ValueError, match="mode"):
         ActivationNoise(policy, mode="parallel")
-    with pytest.raises(ValueError, match="noise has batch size 3"):
-        ActivationNoise(policy).predict(dict(batch), noise=_noise(policy, batch_size=3))
     with pytest.raises(ValueError, match="matches no nn.Linear"):
         ActivationNoise(policy, targets=["no.such.layer"])
     # ACT's encoder is sequence-first: forcing batch axis 0 must raise, not noise the wrong rows

@@ -146,6 +146,12 @@ def test_every_monitor_executes_the_unmonitored_chunk(smolvla, monitor):
     assert u.shape == (2,) and torch.isfinite(u).all()
 
 
+def test_every_monitor_refuses_noise_of_another_batch_size(smolvla, monitor):
+    policy, batch = smolvla
+    with pytest.raises(ValueError, match="noise has batch size 3 but the batch has 2"):
+        monitor.predict(dict(batch), noise=_noise(policy, batch_size=3))
+
+
 def test_every_monitor_leaves_weights_hooks_and_methods_alone_also_after_an_exception(smolvla, monitor):
     from conftest import assert_same_weights, hook_count, raising_inside, snapshot
 

@@ -149,8 +149,6 @@ def test_bad_arguments_get_clear_errors(smolvla):
         PFD(policy, num_variants=1)
     with pytest.raises(ValueError, match="mode"):
         PFD(policy, mode="parallel")
-    with pytest.raises(ValueError, match="noise has batch size 3"):
-        PFD(policy).predict(dict(batch), noise=_noise(policy, batch_size=3))
 
 
 def test_per_entry_episodes_match_single_stream_episodes(smolvla):

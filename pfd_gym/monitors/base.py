@@ -168,6 +168,15 @@ class Monitor(BaseEstimator, ABC):
             )
         return B
 
+    def _entry_noise(self, batch: dict, noise: torch.Tensor | None) -> tuple[int, torch.Tensor]:
+        """(B, z0 (B, H, D)): ``noise`` checked against the batch, or drawn as the unmonitored policy draws it."""
+        B = self._check_entries(batch)
+        if noise is None:
+            noise = self.adapter.sample_noise(B, next(self.policy.parameters()).device)
+        elif noise.shape[0] != B:
+            raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
+        return B, noise
+
     @torch.no_grad()
     def predict(self, batch: dict, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(executed chunk (B, H, d), raw score u_t (B,)) for a pre-processed policy batch."""
@@ -322,15 +331,6 @@ class VarianceMonitor(Monitor):
     def _split(self, batch: dict, noise: torch.Tensor | None):
         """(chunk 0 as (1, B, H, d), a callable returning the other K - 1 chunks (K - 1, B, H, d))."""
         raise NotImplementedError
-
-    def _entry_noise(self, batch: dict, noise: torch.Tensor | None) -> tuple[int, torch.Tensor]:
-        """(B, z0 (B, H, D)): ``noise`` checked against the batch, or drawn as the unmonitored policy draws it."""
-        B = self._check_entries(batch)
-        if noise is None:
-            noise = self.adapter.sample_noise(B, next(self.policy.parameters()).device)
-        elif noise.shape[0] != B:
-            raise ValueError(f"noise has batch size {noise.shape[0]} but the batch has {B}; pass one z0 per entry")
-        return B, noise
 
 
 def _jsonable(value):

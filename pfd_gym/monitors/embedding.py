@@ -44,9 +44,7 @@ class EmbeddingMonitor(Monitor):
     @torch.no_grad()
     def embed(self, batch: dict, noise: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """(the policy's chunk, e_t (B, D)) from one unmonitored pass."""
-        B = self._check_entries(batch)
-        if noise is None:
-            noise = self.adapter.sample_noise(B, next(self.policy.parameters()).device)
+        B, noise = self._entry_noise(batch, noise)
         store: dict = {}
         with capture_input(self._module, store):
             chunk = self.adapter.chunk(dict(batch), noise)

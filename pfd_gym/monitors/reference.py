@@ -136,9 +136,7 @@ class Recorder(Monitor):
 
     @torch.no_grad()
     def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
-        B = self._check_entries(batch)
-        if noise is None:
-            noise = self.adapter.sample_noise(B, next(self.policy.parameters()).device)
+        B, noise = self._entry_noise(batch, noise)
         chunk = self.adapter.chunk(dict(batch), noise)
         for i in range(B):
             entry = i if len(self._current) == B else 0
