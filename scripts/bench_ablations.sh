@@ -1,0 +1,52 @@
+#!/usr/bin/env bash
+# Issue 13's ablations on the full benchmark's recordings (docs/benchmark.md, "Ablations"): one
+# pfd-bench run per stage, each adding one question to the previous ones in the same --out, so a
+# stage scores only its new shards and the last one's results.md holds every table. Every shard is
+# a file, so the script resumes where it stopped: run it again (e.g. once per working session):
+#
+#   setsid nohup bash scripts/bench_ablations.sh > /dev/null 2>&1 < /dev/null &
+#
+# The first run starts from a copy (hard links) of the full run's directory, $FULL (made by
+# `pfd-bench --full --workers 2 --out $FULL`), so the recordings and the main tables' scores are
+# reused and $FULL itself is left as it is.
+# Runs at the lowest priority (nice 19, also its session's autogroup).
+# Log: $OUT.log. Settings (environment variables): FULL, OUT, WORKERS, STAGES (e.g. "1 2").
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+BENCH=${BENCH:-.venv/bin/pfd-bench}
+FULL=${FULL:-$HOME/.cache/pfd_gym/bench/full_v4}
+OUT=${OUT:-$HOME/.cache/pfd_gym/bench/ablations}
+WORKERS=${WORKERS:-2}
+STAGES=${STAGES:-"1 2 3 4 5"}
+export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE
+[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
+exec 9> "$OUT.lock"
+flock -n 9 || { echo "bench_ablations.sh: another instance holds $OUT.lock" >&2; exit 1; }
+log() { echo "[$(date -Is)] $*" >> "$OUT.log"; }
+
+if [ ! -d "$OUT" ]; then
+    [ -f "$FULL/results.json" ] || { echo "no full run in $FULL: run pfd-bench --full --out $FULL first" >&2; exit 1; }
+    log "copying $FULL to $OUT (hard links)"
+    cp -al "$FULL" "$OUT.tmp" && mv "$OUT.tmp" "$OUT"
+fi
+
+# the rule-free sigma grid of each policy type holds what pfd-choose-sigma picks (0.2 SmolVLA, 0.1 ACT)
+stage_args=(
+    "--aggregate-ablation padded_mean,mean,max --methods pfd,sampling,ace,pca_kmeans,rnd,activation_noise"
+    "--reduce-ablation mean,normalized,position"
+    "--target-ablation preset,expert,vision,decoder,all"
+    "--sigma-sensitivity"
+    "--k-ablation 2,3,4,5,6,7,8"
+)
+args=()
+for stage in 1 2 3 4 5; do
+    # shellcheck disable=SC2206
+    args+=(${stage_args[$((stage - 1))]})
+    case " $STAGES " in *" $stage "*) ;; *) continue ;; esac
+    log "stage $stage: pfd-bench --full --out $OUT --workers $WORKERS ${args[*]}"
+    rc=0
+    nice -n 19 "$BENCH" --full --out "$OUT" --workers "$WORKERS" "${args[@]}" >> "$OUT.log" 2>&1 || rc=$?
+    log "stage $stage exited with status $rc"
+    [ "$rc" -eq 0 ] || exit "$rc"
+done
