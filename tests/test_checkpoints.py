@@ -1,4 +1,4 @@
-"""The shipped reference policies load offline in a fresh process and run one chunk."""
+"""The shipped reference policies load offline in a fresh process and run one chunk, unmonitored and monitored."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ _SCRIPT = r"""
 import json, sys, time
 import numpy as np, torch
 t0 = time.perf_counter()
+from pfd_gym import PFD
 from pfd_gym.policies import load_reference_policy, to_policy_batch
 import gymnasium as gym
 import pfd_gym.envs  # noqa: F401
@@ -32,8 +33,16 @@ for name in sys.argv[1:]:
     batch = to_policy_batch(batch_obs, pre, info["task"])
     torch.manual_seed(0)
     with torch.inference_mode():
-        chunk = post(policy.predict_action_chunk(batch))
+        raw = policy.predict_action_chunk(batch)
+        chunk = post(raw)
+    # one monitored chunk at the policy type's preset: the executed chunk is the unmonitored one
+    pfd = PFD(policy, seed=0)
+    pfd.reset(seed=0)
+    torch.manual_seed(0)
+    monitored, u = pfd.predict(batch)
     out[name] = {
+        "monitored_equal": bool(torch.equal(monitored, raw)),
+        "u": float(u[0]),
         "type": policy.config.type,
         "shape": list(chunk.shape),
         "finite": bool(torch.isfinite(chunk).all()),
@@ -72,7 +81,7 @@ def test_checkpoints_load_offline_in_fresh_process(tmp_path):
         env=env,
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=600,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     line = next(ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT"))
@@ -82,6 +91,7 @@ def test_checkpoints_load_offline_in_fresh_process(tmp_path):
         config = json.loads((CHECKPOINTS_DIR / name / "config.json").read_text())
         assert res["shape"] == [1, config["chunk_size"], 4]
         assert res["finite"]
+        assert res["monitored_equal"] and 0 < res["u"] < float("inf"), res
         assert res["dtypes"] == ["torch.float32"]
         assert all(-1.5 < a < 1.5 for a in res["first"])
     assert {out[n]["type"] for n in EXPECTED} == {n.split("_")[0] for n in EXPECTED}
