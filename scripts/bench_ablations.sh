@@ -6,7 +6,7 @@
 #
 #   setsid nohup bash scripts/bench_ablations.sh > /dev/null 2>&1 < /dev/null &
 #
-# The first run starts from a copy (hard links) of the full run's directory, $FULL (made by
+# The first run starts from a copy of the full run's directory (its shards hard-linked), $FULL (made by
 # `pfd-bench --full --workers 2 --out $FULL`), so the recordings and the main tables' scores are
 # reused and $FULL itself is left as it is.
 # Runs at the lowest priority (nice 19, also its session's autogroup).
@@ -27,8 +27,12 @@ log() { echo "[$(date -Is)] $*" >> "$OUT.log"; }
 
 if [ ! -d "$OUT" ]; then
     [ -f "$FULL/results.json" ] || { echo "no full run in $FULL: run pfd-bench --full --out $FULL first" >&2; exit 1; }
-    log "copying $FULL to $OUT (hard links)"
-    cp -al "$FULL" "$OUT.tmp" && mv "$OUT.tmp" "$OUT"
+    log "copying $FULL to $OUT (the shards as hard links: pfd-bench replaces a shard, never writes into one)"
+    mkdir -p "$OUT.tmp"
+    for entry in "$FULL"/*; do
+        if [ -d "$entry" ]; then cp -al "$entry" "$OUT.tmp/"; else cp "$entry" "$OUT.tmp/"; fi
+    done
+    mv "$OUT.tmp" "$OUT"
 fi
 
 # the rule-free sigma grid of each policy type holds what pfd-choose-sigma picks (0.2 SmolVLA, 0.1 ACT)
