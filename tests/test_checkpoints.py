@@ -12,8 +12,8 @@ import pytest
 
 from pfd_gym.policies.checkpoints import CHECKPOINTS_DIR, list_reference_policies
 
-# act_mw4 joins once its training run is exported (docs/policies.md).
-EXPECTED = ("smolvla_mw4", "act_mw4")
+# smolvla_mw10: the broad policy (docs/policies.md, "The broad policy").
+EXPECTED = ("smolvla_mw4", "act_mw4", "smolvla_mw10")
 MAX_BYTES = 25 * 2**20
 
 _SCRIPT = r"""

@@ -112,6 +112,8 @@ def export_checkpoint(
     save_file(state, dst / _MODEL_FILE, metadata={"format": "pt", _DTYPE_KEY: weights_dtype})
 
     config = json.loads((dst / "config.json").read_text())
+    # a resumed lerobot run stores the checkpoint it resumed from: a path of the training machine
+    config["pretrained_path"] = None
     if "vlm_model_name" in config:
         vlm = vlm_reference(config["vlm_model_name"])
         config["vlm_model_name"] = vlm
