@@ -153,6 +153,7 @@ class RolloutMonitor:
         self.dataset = dataset = ctx.data.dataset
         self.dataset_root = Path(dataset.root)
         self._first_episode = int(dataset.num_episodes)  # > 0 under lerobot-rollout --resume=true
+        self._earlier_runs, self._earlier_episodes = self._read_earlier_record()
         missing = [k for k in self.extra_features() if k not in dataset.features]
         if missing:
             raise ValueError(f"--monitor: the dataset lacks the score columns {missing} (a resumed dataset "
@@ -355,16 +356,18 @@ class RolloutMonitor:
             # rtc: inferences in flight when an episode ended, computed with its factors and not counted after it
             "stale_inferences": getattr(self.tap, "stale", 0) if self.tap is not None else self._stale,
         }
+        record = {**run, "runs": self._earlier_runs + [run | {"first_episode": self._first_episode}],
+                  "episodes": self._earlier_episodes + self.episodes}
+        (self.dataset_root / RECORD_NAME).write_text(json.dumps(to_jsonable(record), indent=1))
+
+    def _read_earlier_record(self) -> tuple[list[dict], list[dict]]:
+        """(runs, episodes) of the record a resumed dataset already has, read once before this run rewrites it."""
         path = self.dataset_root / RECORD_NAME
-        # a resumed dataset keeps the record of the runs before this one (their episodes precede its first)
-        runs, earlier = [], []
-        if self._first_episode and path.is_file():
-            old = json.loads(path.read_text())
-            runs = [r for r in old.get("runs") or [{k: old.get(k) for k in run} | {"first_episode": 0}]
-                    if r["first_episode"] < self._first_episode]
-            earlier = [e for e in old.get("episodes", []) if e["episode_index"] < self._first_episode]
-        record = {**run, "runs": runs + [run | {"first_episode": self._first_episode}], "episodes": earlier + self.episodes}
-        path.write_text(json.dumps(to_jsonable(record), indent=1))
+        if not (self._first_episode and path.is_file()):
+            return [], []
+        old = json.loads(path.read_text())
+        runs = old.get("runs") or [{k: v for k, v in old.items() if k != "episodes"} | {"first_episode": 0}]
+        return runs, [e for e in old.get("episodes", []) if e["episode_index"] < self._first_episode]
 
 
 def _rollout_modules():

@@ -218,7 +218,6 @@ def interval_table(run: dict, methods: list[str]) -> str:
     header = ["method"] + [f"{s} {k}" for s in shifts for k in ("AUROC [95%]", "matched [95%]", "p(PFD > it)")]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
 
-    ci = _with_ci
     beats = run.get("pfd_beats", {})
     for m in methods:
         if m not in run["methods"]:
@@ -227,7 +226,7 @@ def interval_table(run: dict, methods: list[str]) -> str:
         for s in shifts:
             r = run["methods"][m]["metrics"][s]
             p = beats.get(m, {}).get(s)
-            cells += [ci(r, "auroc"), ci(r, "matched_auroc"), "" if p is None else _fmt(p)]
+            cells += [_with_ci(r, "auroc"), _with_ci(r, "matched_auroc"), "" if p is None else _fmt(p)]
         lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
