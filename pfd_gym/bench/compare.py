@@ -1,0 +1,132 @@
+"""Policy against policy: the length-controlled metrics of several benchmark runs side by side.
+
+Issue 16 asks whether PFD's matched AUROC grows with the policy's size and
+breadth.  Each run's ``results.json`` (written by ``pfd-bench``) holds, per
+policy, the matched AUROC of every method with its bootstrap interval and the
+*null* control's range; this module puts them in one table per question,
+beside what each policy is (parameters, tasks and demonstrations, from the
+checkpoint's ``training.json``).  Nothing is recomputed: two runs on
+different rollouts are compared by their intervals, not by a paired test.
+
+    python -m pfd_gym.bench.compare docs/bench/full_results.json ~/.cache/pfd_gym/bench/smolvla_mw10_on_mw4/results.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+from .config import ALL_METHODS, METHOD_LABELS
+from .report import CONTROL_LABELS, _fmt, _with_ci
+
+
+def load_runs(paths: list[str | Path], policies: list[str] | None = None) -> list[dict]:
+    """Every policy run of the given ``results.json`` files, in order (``policies``: keep these names only)."""
+    runs = []
+    for path in paths:
+        results = json.loads(Path(path).read_text())
+        for run in results["policies"].values():
+            if policies is None or run["policy"] in policies:
+                runs.append({**run, "_eval_per_task": results["config"]["eval_per_task"], "_source": str(path)})
+    if not runs:
+        raise ValueError(f"no policy runs {'named ' + ', '.join(policies) + ' ' if policies else ''}in {paths}")
+    return runs
+
+
+def describe(policy: str) -> dict[str, Any]:
+    """Parameters and training data of a policy from its checkpoint's ``training.json`` (empty if it has none)."""
+    from ..policies.checkpoints import training_record
+
+    try:
+        record = training_record(policy)
+    except ValueError:
+        return {}
+    data = record.get("dataset", {})
+    out = {"parameters": record.get("parameters"), "steps": record.get("steps")}
+    if data:
+        out["data"] = f"{data.get('name', '?')}: {len(data.get('tasks', []))} tasks, {data.get('episodes', '?')} demos"
+    return out
+
+
+def _shifts(runs: list[dict]) -> list[str]:
+    return [s for s in runs[0]["shifts"] if all(s in r["shifts"] for r in runs)]
+
+
+def _successes(run: dict, shift: str) -> str:
+    s = run["sets"][shift]
+    return f"{s['successes']} / {s['failures']}"
+
+
+def policy_table(runs: list[dict], method: str = "pfd") -> str:
+    """One row per policy: what it is, and ``method``'s matched AUROC [95%] per shift, the null range beside it."""
+    shifts = _shifts(runs)
+    header = ["policy", "parameters", "training data", "eval seeds / task"]
+    for s in shifts:
+        header += [f"{s} successes / failures", f"{s} matched AUROC [95%]", f"{s} null range"]
+    header.append("avg matched AUROC")
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for run in runs:
+        info = describe(run["policy"])
+        params = info.get("parameters")
+        cells = [f"`{run['policy']}`", f"{params / 1e6:.2f} M" if params else "-", info.get("data", "-"),
+                 str(run["_eval_per_task"])]
+        m = run["methods"][method]
+        null = run.get("controls", {}).get("null", {}).get("metrics", {})
+        for s in shifts:
+            lo, hi = null.get(s, {}).get("matched_auroc_range", [None, None])
+            cells += [_successes(run, s), _with_ci(m["metrics"][s], "matched_auroc"), f"{_fmt(lo)}-{_fmt(hi)}"]
+        cells.append(_fmt(m["average"]["matched_auroc"]))
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def method_table(runs: list[dict]) -> str:
+    """Every method and both controls of every run: matched AUROC [95%] per shift and the average."""
+    shifts = _shifts(runs)
+    header = ["policy", "method"] + [f"{s} matched AUROC [95%]" for s in shifts] + ["avg"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for run in runs:
+        for name in [m for m in ALL_METHODS if m in run["methods"]]:
+            m = run["methods"][name]
+            cells = [_with_ci(m["metrics"][s], "matched_auroc") for s in shifts]
+            lines.append(f"| `{run['policy']}` | {METHOD_LABELS.get(name, name)} | " + " | ".join(cells)
+                         + f" | {_fmt(m['average']['matched_auroc'])} |")
+        for name, c in run.get("controls", {}).items():
+            cells = []
+            for s in shifts:
+                r = c["metrics"][s]
+                lo, hi = r.get("matched_auroc_range", [None, None])
+                cells.append(_fmt(r["matched_auroc"]) + (f" ({_fmt(lo)}-{_fmt(hi)})" if lo is not None else ""))
+            lines.append(f"| `{run['policy']}` | {CONTROL_LABELS.get(name, name)} | " + " | ".join(cells)
+                         + f" | {_fmt(c['average']['matched_auroc'])} |")
+    return "\n".join(lines)
+
+
+def markdown(runs: list[dict], method: str = "pfd") -> str:
+    sources = sorted({r["_source"] for r in runs})
+    return "\n".join([
+        f"{METHOD_LABELS.get(method, method)}'s length-controlled AUROC by policy (from {', '.join(sources)}):", "",
+        policy_table(runs, method), "",
+        "Every method, and the controls (*null*: mean of its draws, its 95% range in parentheses):", "",
+        method_table(runs), "",
+    ])
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m pfd_gym.bench.compare", description=__doc__.split("\n\n")[0])
+    p.add_argument("results", nargs="+", type=Path, help="results.json files of pfd-bench runs")
+    p.add_argument("--policies", type=lambda t: [x for x in t.split(",") if x],
+                   help="comma-separated policy names to keep (default: every policy of every file)")
+    p.add_argument("--method", default="pfd", help="the method of the first table (default pfd)")
+    p.add_argument("--out", type=Path, help="also write the tables to this Markdown file")
+    args = p.parse_args(argv)
+    text = markdown(load_runs(args.results, args.policies), args.method)
+    print(text)
+    if args.out:
+        args.out.write_text(text)
+
+
+if __name__ == "__main__":
+    main()
