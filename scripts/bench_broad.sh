@@ -13,7 +13,7 @@
 # 3. the same benchmark with Sampling and ACE added (reuses stage 1's recordings and scores);
 # 4. all 100 evaluation seeds per task, every method (smolvla_mw4's set sizes);
 # 5. pfd-choose-sigma on it (docs/sigma.md), as for smolvla_mw4.
-# At its measured cost on the 2 cores (docs/benchmark.md) stages 1-3 take about 2.5 hours.
+# Measured on the 2 cores with nothing beside it (docs/benchmark.md): stage 1 took 1 h 26 min.
 # Runs at the lowest priority (nice 19, also its session's autogroup). Log: $OUT/bench_broad.log.
 # Settings (environment variables): OUT, BENCH_OUT, WORKERS, STAGES (e.g. "2 3").
 set -euo pipefail

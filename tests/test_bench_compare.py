@@ -41,9 +41,10 @@ def test_unknown_policy_is_refused_with_what_the_files_hold():
         compare.load_runs([FULL], policies=["smolvla_mw10"])
 
 
-def test_cli_writes_the_markdown(tmp_path, capsys):
-    out = tmp_path / "table.md"
-    compare.main([str(FULL), "--policies", "smolvla_mw4", "--out", str(out)])
+def test_cli_writes_the_markdown_and_the_figure(tmp_path, capsys):
+    out, png = tmp_path / "table.md", tmp_path / "fig.png"
+    compare.main([str(FULL), "--policies", "smolvla_mw4", "--out", str(out), "--plot", str(png)])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     printed = capsys.readouterr().out
     assert out.read_text() in printed
     assert "0.423 [0.363, 0.484]" in out.read_text()

@@ -104,6 +104,38 @@ def method_table(runs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def plot(runs: list[dict], path: Path) -> Path:
+    """Matched AUROC with its 95% interval, per shift, method and policy; the null control's range in grey."""
+    from .figures import _plt, _save
+
+    plt = _plt()
+    shifts = _shifts(runs)
+    methods = [m for m in ALL_METHODS if any(m in r["methods"] for r in runs)]
+    fig, axes = plt.subplots(1, len(shifts), figsize=(4.2 * len(shifts), 3.6), sharey=True, squeeze=False)
+    width = 0.8 / len(runs)
+    for ax, s in zip(axes[0], shifts):
+        for i, run in enumerate(runs):
+            xs = [j - 0.4 + width * (i + 0.5) for j in range(len(methods))]
+            lo, hi = run.get("controls", {}).get("null", {}).get("metrics", {}).get(s, {}).get(
+                "matched_auroc_range", [None, None])
+            if lo is not None:
+                ax.fill_between([xs[0] - width / 2, xs[-1] + width / 2], lo, hi, color=f"C{i}", alpha=0.12, lw=0)
+            for x, m in zip(xs, methods):
+                r = run["methods"].get(m, {}).get("metrics", {}).get(s)
+                if r is None or r.get("matched_auroc") is None:
+                    continue
+                v, (a, b) = r["matched_auroc"], r["matched_auroc_ci"]
+                ax.errorbar(x, v, yerr=[[v - a], [b - v]], fmt="o", color=f"C{i}", capsize=3,
+                            label=run["policy"] if (s == shifts[0] and m == methods[0]) else None)
+        ax.axhline(0.5, color="k", lw=0.8, ls=":")
+        ax.set_xticks(range(len(methods)), [METHOD_LABELS.get(m, m) for m in methods], rotation=30)
+        ax.set_title(f"{s}: matched AUROC [95%]")
+    axes[0][0].set_ylabel("matched AUROC")
+    fig.suptitle("shaded: each policy's null-control 95% range; dotted: 0.5 (no information)", fontsize=9)
+    axes[0][0].legend(loc="lower left", fontsize=8)
+    return _save(fig, path)
+
+
 def markdown(runs: list[dict], method: str = "pfd") -> str:
     sources = sorted({r["_source"] for r in runs})
     return "\n".join([
@@ -121,11 +153,15 @@ def main(argv: list[str] | None = None) -> None:
                    help="comma-separated policy names to keep (default: every policy of every file)")
     p.add_argument("--method", default="pfd", help="the method of the first table (default pfd)")
     p.add_argument("--out", type=Path, help="also write the tables to this Markdown file")
+    p.add_argument("--plot", type=Path, help="also draw every method's matched AUROC per policy to this PNG")
     args = p.parse_args(argv)
-    text = markdown(load_runs(args.results, args.policies), args.method)
+    runs = load_runs(args.results, args.policies)
+    text = markdown(runs, args.method)
     print(text)
     if args.out:
         args.out.write_text(text)
+    if args.plot:
+        print(f"figure: {plot(runs, args.plot)}")
 
 
 if __name__ == "__main__":
