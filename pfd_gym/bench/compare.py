@@ -132,7 +132,7 @@ def plot(runs: list[dict], path: Path) -> Path:
         ax.set_title(f"{s}: matched AUROC [95%]")
     axes[0][0].set_ylabel("matched AUROC")
     fig.suptitle("shaded: each policy's null-control 95% range; dotted: 0.5 (no information)", fontsize=9)
-    axes[0][0].legend(loc="lower left", fontsize=8)
+    axes[0][0].legend(loc="upper left", fontsize=8)
     return _save(fig, path)
 
 
