@@ -44,7 +44,7 @@ def describe(policy: str) -> dict[str, Any]:
     except ValueError:
         return {}
     data = record.get("dataset", {})
-    out = {"parameters": record.get("parameters"), "steps": record.get("steps")}
+    out = {"parameters": record.get("parameters")}
     if data:
         out["data"] = f"{data.get('name', '?')}: {len(data.get('tasks', []))} tasks, {data.get('episodes', '?')} demos"
     return out
@@ -105,7 +105,7 @@ def method_table(runs: list[dict]) -> str:
 
 
 def plot(runs: list[dict], path: Path) -> Path:
-    """Matched AUROC with its 95% interval, per shift, method and policy; the null control's range in grey."""
+    """Matched AUROC with its 95% interval, per shift, method and policy; each policy's null range shaded in its colour."""
     from .figures import _plt, _save
 
     plt = _plt()
