@@ -122,7 +122,9 @@ def test_sigma_zero_gives_zero(fixture, request):
     noise = _noise(policy) if fixture == "smolvla" else None
     for mode in ("batched", "sequential"):
         _, u = ActivationNoise(policy, sigma=0.0, mode=mode).predict(dict(batch), noise=noise)
-        assert torch.equal(u, torch.zeros(2))
+        # sigma = 0: every variant is the base model, but computed at another batch size than the executed chunk
+        # (variants stacked in the batch), and some CPUs' matmul kernels round by shape (CI saw u = 1e-15)
+        assert torch.allclose(u, torch.zeros_like(u), rtol=0, atol=1e-10)
 
 
 @pytest.mark.parametrize("mode", ["batched", "sequential"])

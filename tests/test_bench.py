@@ -158,10 +158,19 @@ def test_sigma_is_chosen_on_in_distribution_data_and_k_ablation_scores_every_k(m
     assert run["methods"]["pfd"]["spec"]["sigma"] == run["sigma"]
     assert set(run["k_ablation"]) == {"pfd", "sampling"}
     assert set(run["k_ablation"]["pfd"]) == {"2", "5"}
-    assert run["k_ablation"]["pfd"]["5"]["pos"] == run["methods"]["pfd"]["metrics"]["pos"]["auroc"]
+    main = run["methods"]["pfd"]["metrics"]["pos"]
+    # length-controlled like the main table: K = 5 is the main row itself (no p-value against itself)
+    k5, k2 = run["k_ablation"]["pfd"]["5"], run["k_ablation"]["pfd"]["2"]
+    assert k5["metrics"]["pos"]["matched_auroc"] == main["matched_auroc"] and k5["pvalue_vs_main"] is None
+    assert k2["spec"]["num_variants"] == 2 and set(k2["pvalue_vs_main"]) == {"pos", "env", "obj"}
+    assert len(k2["metrics"]["pos"]["matched_auroc_ci"]) == 2
     # the sensitivity on the shifted sets is reported, not used: the chosen sigma's row is the main PFD row
-    assert set(run["sigma_sensitivity"]) == {"0.05", "0.5"}
-    assert run["sigma_sensitivity"][repr(run["sigma"])]["pos"] == run["methods"]["pfd"]["metrics"]["pos"]["auroc"]
+    sens = run["sigma_sensitivity"]
+    assert set(sens) == {"0.05", "0.5"}
+    assert sens[repr(run["sigma"])]["metrics"]["pos"]["matched_auroc"] == main["matched_auroc"]
+    assert sens[repr(run["sigma"])]["pvalue_vs_main"] is None
+    other = next(v for s, v in sens.items() if float(s) != run["sigma"])
+    assert other["spec"]["sigma"] != run["sigma"] and len(other["metrics"]["pos"]["matched_auroc_ci"]) == 2
 
 
 def test_outputs_json_markdown_and_figures(mini):
@@ -170,6 +179,7 @@ def test_outputs_json_markdown_and_figures(mini):
     assert data["policies"][KEY]["sigma"] == results["policies"][KEY]["sigma"]
     text = (root / "results.md").read_text()
     assert "| PFD |" in text and "theirs" in text and "seed parity" in text
+    assert "| PFD, K=2 |" in text and "| PFD, K=5 (main) |" in text and "| PFD, sigma=0.5" in text
     for name in ("bench_score_curves.png", "bench_k_ablation.png", "bench_sigma.png"):
         assert (root / name).stat().st_size > 1000, name
     assert len(results["policies"][KEY]["curves"]) == 3  # one failure per shift

@@ -48,7 +48,9 @@ def test_sigma_zero_gives_zero_and_positive_sigma_gives_positive(smolvla):
     policy, batch = smolvla
     noise = _noise(policy)
     _, u0 = PFD(policy, sigma=0.0).predict(dict(batch), noise=noise)
-    assert torch.equal(u0, torch.zeros(2))
+    # sigma = 0: every variant is the base model, but computed at another batch size than the executed chunk
+    # (variants stacked in the batch), and some CPUs' matmul kernels round by shape (CI saw u = 1e-15)
+    assert torch.allclose(u0, torch.zeros_like(u0), rtol=0, atol=1e-10)
     _, u = PFD(policy, sigma=0.5).predict(dict(batch), noise=noise)
     assert (u > 0).all()
 

@@ -90,13 +90,14 @@ def k_ablation(results: dict, path: Path) -> Path | None:
     for i, (key, run) in enumerate(runs):
         for j, (method, per_k) in enumerate(run["k_ablation"].items()):
             ks = sorted(int(k) for k in per_k)
-            ax.plot(ks, [per_k[str(k)]["average"] for k in ks], marker="o", color=f"C{2 * i + j}",
-                    label=f"{METHOD_LABELS[method]} ({key})")
+            ax.plot(ks, [per_k[str(k)]["average"]["matched_auroc"] for k in ks], marker="o", color=f"C{2 * i + j}",
+                    label=f"{METHOD_LABELS[method]} ({key}), matched AUROC")
     paper = PAPER["k_ablation"]["pfd"]
     ks = sorted(int(k) for k in paper)
-    ax.plot(ks, [paper[str(k)] for k in ks], ls="--", color="gray", marker="x", label="PFD (paper's, LIBERO-PRO)")
+    ax.plot(ks, [paper[str(k)] for k in ks], ls="--", color="gray", marker="x", label="PFD (paper's AUROC, LIBERO-PRO)")
     ax.set_xlabel("K (variants / samples)")
     ax.set_ylabel("AUROC (average over shifts)")
+    ax.axhline(0.5, color="black", lw=0.6, alpha=0.5)
     ax.set_xticks(ks)
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
@@ -121,8 +122,8 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
                     label=f"{key}: in-distribution ({labels.get('failures', '?')} {why}; chooses sigma)")
         sens = run.get("sigma_sensitivity")
         if sens:
-            ax.plot([float(s) for s in sens], [v["average"] for v in sens.values()], ls="--", marker=".",
-                    color=f"C{i}", alpha=0.7, label=f"{key}: shifted sets (sensitivity only)")
+            ax.plot([float(s) for s in sens], [v["average"]["matched_auroc"] for v in sens.values()], ls="--",
+                    marker=".", color=f"C{i}", alpha=0.7, label=f"{key}: shifted sets, matched (sensitivity only)")
         used = float(run["sigma"])
         ax.axvline(used, color=f"C{i}", lw=0.8, alpha=0.5)
     ax.set_xscale("log")

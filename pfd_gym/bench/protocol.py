@@ -372,12 +372,9 @@ class Bench:
         methods = [m for m in cfg.methods if self.applicable(run, m)]
         main = {m: self.spec(run, m, sigma=sigma) for m in methods}
         ablation_methods = [m for m in ("pfd", "sampling") if m in methods]
-        ablation = {(m, k): self.spec(run, m, k=k, sigma=sigma) for m in ablation_methods for k in cfg.k_ablation}
         # the ablations are reported on the shifted sets only (the none set is the sigma sweep's)
         shifted = [s for s in shifts if s != "none"] or shifts
         self.ensure_scores(run, list(main.values()), ["calibration", *shifts], f"score {run.name}")
-        extra = [s for s in ablation.values() if s not in main.values()]
-        self.ensure_scores(run, extra, ["calibration", *shifted], f"K ablation {run.name}")
         result: dict[str, Any] = {
             "policy": run.name, "suite": run.suite, "tasks": run.tasks, "policy_type": run.type,
             "stochastic": run.stochastic, "fingerprint": run.fingerprint, "image_size": run.image_size,
@@ -389,8 +386,7 @@ class Bench:
                          for name, per_shift in self.controls(run, main["pfd"], shifts).items()},
             "not_applicable": {m: "deterministic policy: every sample would be the same chunk"
                                for m in cfg.methods if not self.applicable(run, m)},
-            "k_ablation": {m: {str(k): {s: v["auroc"] for s, v in self.metrics(run, spec, shifted).items()}
-                               for (mm, k), spec in ablation.items() if mm == m} for m in ablation_methods},
+            "k_ablation": self.k_ablation(run, main, sigma, ablation_methods, shifted),
             "sets": describe_sets(cfg, run),
         }
         if "pfd" in main:
@@ -398,14 +394,8 @@ class Bench:
         if "none" in shifts:
             for name, spec in main.items():
                 result["methods"][name]["false_alarm"] = self.false_alarm(run, spec)
-        if cfg.sigma_sensitivity:
-            grid = cfg.grid_for(run.type)
-            specs = [self.spec(run, "pfd", sigma=s) for s in grid]
-            self.ensure_scores(run, specs, ["calibration", *shifted], f"sigma sensitivity {run.name}")
-            result["sigma_sensitivity"] = {
-                repr(float(s)): {sh: v["auroc"] for sh, v in self.metrics(run, spec, shifted).items()}
-                for s, spec in zip(grid, specs)
-            }
+        if cfg.sigma_sensitivity and "pfd" in main:
+            result["sigma_sensitivity"] = self.sigma_sensitivity(run, main, shifted)
         if cfg.aggregate_ablation and "pfd" in main:
             result["aggregate_ablation"] = self.aggregate_ablation(run, main, shifted)
         if cfg.reduce_ablation:
@@ -417,6 +407,31 @@ class Bench:
         if "pfd" in main:  # the figure's data, kept in the results with or without the figure
             result["curves"] = self.curves(run, main["pfd"], shifts)
         return result
+
+    def k_ablation(self, run: PolicyRun, main: dict[str, dict], sigma: float, methods: list[str],
+                   shifts: list[str]) -> dict[str, dict]:
+        """Issue 13 point 7: PFD and Sampling with K of ``config.k_ablation``, same sigma and recordings.
+
+        ``{method: {str(K): entry}}``, each entry as :meth:`rescore`'s (length-controlled
+        metrics with intervals, ``pvalue_vs_main`` against the main table's K).
+        """
+        specs = {(str(k), m): self.spec(run, m, k=k, sigma=sigma) for m in methods for k in self.config.k_ablation}
+        out: dict[str, dict] = {m: {} for m in methods}
+        for k, per_method in self.rescore(run, main, specs, shifts, f"K ablation {run.name}").items():
+            for m, entry in per_method.items():
+                out[m][k] = entry
+        return out
+
+    def sigma_sensitivity(self, run: PolicyRun, main: dict[str, dict], shifts: list[str]) -> dict[str, dict]:
+        """PFD at every sigma of the policy type's grid on the shifted sets: reported, never used to choose.
+
+        ``{repr(sigma): entry}``, each entry as :meth:`rescore`'s, ``pvalue_vs_main``
+        against the sigma the main table used.
+        """
+        grid = self.config.grid_for(run.type)
+        specs = {(repr(float(s)), "pfd"): self.spec(run, "pfd", sigma=s) for s in grid}
+        return {s: per_method["pfd"]
+                for s, per_method in self.rescore(run, main, specs, shifts, f"sigma sensitivity {run.name}").items()}
 
     def aggregate_ablation(self, run: PolicyRun, main: dict[str, dict], shifts: list[str]) -> dict[str, dict]:
         """Every main method and both controls under each aggregation of ``config.aggregate_ablation``.

@@ -64,11 +64,6 @@ def assemble(results: dict) -> dict:
         run["shifts"] = shifts
         for method in [*run["methods"].values(), *run.get("controls", {}).values()]:
             method["average"] = average(method["metrics"], shifts)
-        for per_shift in run.get("sigma_sensitivity", {}).values():
-            per_shift["average"] = _nanmean(per_shift.get(s, float("nan")) for s in shifts)
-        for method, ks in run["k_ablation"].items():
-            for k, per_shift in ks.items():
-                per_shift["average"] = _nanmean(per_shift.get(s, float("nan")) for s in shifts)
     results["paper"] = PAPER
     return results
 
@@ -287,18 +282,13 @@ def sets_table(run: dict) -> str:
 
 
 def k_table(run: dict) -> str | None:
+    """Issue 13 point 7: PFD and Sampling against K (length-controlled, same sigma and recordings)."""
     ks = run.get("k_ablation") or {}
     if not any(ks.values()):
         return None
-    all_k = sorted({int(k) for v in ks.values() for k in v})
-    header = ["method"] + [f"K={k}" for k in all_k]
-    rows = []
-    for method, per_k in ks.items():
-        rows.append([_label(method)] + [_cell(per_k.get(str(k), {}).get("average", float("nan"))) for k in all_k])
-    for method, per_k in PAPER["k_ablation"].items():
-        rows.append([{"text": f"{METHOD_LABELS[method]} (paper's, LIBERO-PRO)", "rank_value": None}]
-                    + [{"text": _fmt(per_k.get(str(k))), "rank_value": None} for k in all_k])
-    return _table(header, rows, [None] * len(header))
+    rows = [(f"{METHOD_LABELS.get(m, m)}, K={k}" + _main(entry), entry, False)
+            for m, per_k in ks.items() for k, entry in sorted(per_k.items(), key=lambda kv: int(kv[0]))]
+    return _ablation_table(run, rows + _control_rows(run.get("controls", {})))
 
 
 def sigma_table(run: dict) -> str | None:
@@ -328,17 +318,13 @@ def sweep_rule(info: dict) -> str:
 
 
 def sensitivity_table(run: dict) -> str | None:
+    """PFD at every sigma of the grid on the shifted sets (length-controlled; reported, never used to choose)."""
     sens = run.get("sigma_sensitivity")
     if not sens:
         return None
-    shifts = run["shifts"]
-    header = ["sigma"] + [f"{s} AUROC" for s in shifts] + ["Avg AUROC"]
-    rows = []
-    for sigma, per_shift in sens.items():
-        mark = " (used)" if float(sigma) == float(run["sigma"]) else ""
-        rows.append([{"text": f"{float(sigma):g}{mark}", "rank_value": None}]
-                    + [_cell(per_shift.get(s, float("nan"))) for s in shifts] + [_cell(per_shift["average"])])
-    return _table(header, rows, [None] + [True] * (len(shifts) + 1))
+    rows = [(f"PFD, sigma={float(s):g}" + _main(entry), entry, False)
+            for s, entry in sorted(sens.items(), key=lambda kv: float(kv[0]))]
+    return _ablation_table(run, rows + _control_rows(run.get("controls", {})))
 
 
 # --------------------------------------------------------------------------- the score-option ablations
@@ -463,6 +449,15 @@ def ablation_sections(run: dict, methods: list[str], cfg: dict) -> list[str]:
             "(main): the setting of the main tables. Control rows: *length* as in the main table, *null* its "
             "mean over the draws with the 2.5-97.5% range across draws in brackets; never ranked.")
     out = []
+    t = sensitivity_table(run)
+    if t:
+        out += ["### Sensitivity: PFD against sigma on the shifted sets (reported, never used to choose sigma)", "",
+                note + " (main): the sigma of the main tables.", "", t, ""]
+    t = k_table(run)
+    if t:
+        out += ["### How many variants: K (same sigma, same recordings)", "",
+                note + " (main): the K of the main tables. Cost per inference grows about linearly with K "
+                "(docs/engine.md, \"Cost: the overhead benchmark\").", "", t, ""]
     t = target_table(run, methods)
     if t:
         out += ["### Where to perturb: other target sets (same sigma, same recordings)", "",
@@ -573,16 +568,9 @@ def markdown(results: dict, command: str | None = None) -> str:
         if t:
             out += ["### After success (fixed-length episodes run on to the time limit)", "", t, ""]
         out += ["### Sets", "", sets_table(run), ""]
-        t = k_table(run)
-        if t:
-            out += ["### AUROC against K (average over the shifts)", "", t, ""]
         t = sigma_table(run)
         if t:
             out += ["### AUROC against sigma (in-distribution set)", "", sweep_rule(sel), "", t, ""]
-        t = sensitivity_table(run)
-        if t:
-            out += ["### Sensitivity: PFD's AUROC on the shifted sets against sigma (reported, never used to "
-                    "choose sigma)", "", t, ""]
         out += ablation_sections(run, methods, cfg)
     out += ["## Beside the paper's own numbers", "",
             f"Averages over the shifts. The paper's columns are **theirs** ({PAPER['setting']}), not a run of "
