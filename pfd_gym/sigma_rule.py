@@ -20,7 +20,11 @@ seeds (base success minus variant success), with a percentile bootstrap
 interval (scipy, paired).
 
 Writes ``sigma_rule.json`` (every episode, rewritten after every job, so an
-interrupted run resumes), ``sigma_rule.md`` (the table) and ``sigma_rule.png``.
+interrupted run resumes; once complete also ``choice``: the chosen sigma, the
+table and the settings), ``sigma_rule.md`` (the table) and ``sigma_rule.png``.
+``pfd-bench --sigma rule --sigma-rule POLICY=DIR`` uses that choice
+(:func:`load_choice`); the shipped reference policies' choices are in
+``pfd_gym/assets/sigma_rule/<name>.json`` (:func:`shipped_choice`).
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ from .seeds import SIGMA_RULE_SEED_BASE
 
 #: the largest drop of the variants' success rate, in points of rate (0.05 = 5 points), still "competent"
 DEFAULT_TOLERANCE = 0.05
+#: the rule's choices for the shipped reference policies (``choice`` of their sigma_rule.json, docs/sigma.md)
+SHIPPED_DIR = Path(__file__).resolve().parent / "assets" / "sigma_rule"
 
 
 def _outcomes(results: list[dict]) -> dict[int, bool]:
@@ -166,6 +172,7 @@ def run(policy: str, suite: str, grid: list[float] | None = None, episodes: int 
     ``rows`` (:func:`competence_table`), ``sigma``, ``where``, ``markdown``
     and, with ``out``, the paths written there.
     """
+    from .bench.store import write_json
     from .perturb.policy_types import POLICY_TYPES, known_type
     from .policies.checkpoints import load_reference_policy
     from .policies.evaluate_success import evaluate
@@ -187,8 +194,6 @@ def run(policy: str, suite: str, grid: list[float] | None = None, episodes: int 
 
     def save(_=None):
         if path:
-            from .bench.store import write_json
-
             write_json(path, {"policy": policy, "suite": suite, "results": results})
 
     common = dict(suite=suite, shifts=["none"], episodes=episodes, first_seed=first_seed,
@@ -211,6 +216,11 @@ def run(policy: str, suite: str, grid: list[float] | None = None, episodes: int 
     base = by_setting[json.dumps(None)]
     rows = competence_table(base, {p["sigma"]: by_setting[json.dumps(p, sort_keys=True)] for p in settings[1:]})
     sigma, where = choose_sigma(rows, tolerance)
+    if path:
+        settings = dict(grid=grid, episodes=episodes, num_variants=num_variants, rank=rank, targets=targets,
+                        monitor_seed=monitor_seed, first_seed=first_seed, max_episode_steps=max_episode_steps)
+        write_json(path, {"policy": policy, "suite": suite, "results": results,
+                          "choice": dict(sigma=sigma, where=where, tolerance=tolerance, rows=rows, settings=settings)})
     text = markdown(rows, sigma, where, tolerance, policy, suite)
     report = dict(policy=policy, suite=suite, tolerance=tolerance, rows=rows, sigma=sigma, where=where, markdown=text)
     if out:
@@ -219,6 +229,38 @@ def run(policy: str, suite: str, grid: list[float] | None = None, episodes: int 
         report["paths"] = [str(path), str(out / "sigma_rule.md"),
                            str(plot(rows, sigma, tolerance, out / "sigma_rule.png", f"{policy} on {suite}"))]
     return report
+
+
+def load_choice(source: str | Path, policy: str | None = None) -> dict:
+    """The rule's choice stored by :func:`run` (``source``: its ``--out`` directory or its sigma_rule.json).
+
+    Returns the ``choice`` dict (``sigma``, ``where``, ``tolerance``, ``rows``,
+    ``settings``) with ``policy``, ``suite`` and ``source`` added.  Raises when
+    the run is incomplete, chose no sigma, or was made for another ``policy``.
+    """
+    path = Path(source).expanduser()
+    if path.is_dir():
+        path = path / "sigma_rule.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"no pfd-choose-sigma result at {path}: run pfd-choose-sigma --policy ... --out DIR "
+                                f"and pass that DIR")
+    data = json.loads(path.read_text())
+    if "choice" not in data:
+        raise ValueError(f"{path} is an incomplete pfd-choose-sigma run (no 'choice'): run the same command again "
+                         f"to finish it")
+    if policy is not None and str(data["policy"]) != str(policy):
+        raise ValueError(f"{path} is pfd-choose-sigma's result for {data['policy']!r}, not for {policy!r}")
+    choice = data["choice"]
+    if choice.get("sigma") is None:
+        raise ValueError(f"{path}: the rule chose no sigma ({choice.get('where')}: even the smallest sigma of the "
+                         f"grid broke the policy); rerun pfd-choose-sigma with a grid extended downward")
+    return {**choice, "policy": data["policy"], "suite": data["suite"], "source": str(path)}
+
+
+def shipped_choice(policy: str) -> dict | None:
+    """The rule's choice for a shipped reference policy, or None for a policy without one."""
+    path = SHIPPED_DIR / f"{policy}.json"
+    return load_choice(path, policy) if path.is_file() else None
 
 
 def main(argv: list[str] | None = None) -> None:

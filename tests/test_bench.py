@@ -470,6 +470,30 @@ def test_sigma_preset_takes_the_policy_types_default_without_a_sweep(mini):
         "smolvla_mw4": "preset", "act_mw4": 0.2}
 
 
+def test_sigma_rule_takes_pfd_choose_sigmas_choice_else_the_preset(mini, tmp_path):
+    from pfd_gym.bench.cli import _paths, _sigma
+    from pfd_gym.perturb.policy_types import POLICY_TYPES
+
+    config, root, _ = mini
+    run = _bench(config.replace(sigma="rule", sigma_sweep_policies=[]), root).runs[0]
+    # no choice for a tiny random policy: the preset, and the results say why
+    sigma, info = _bench(config.replace(sigma="rule", sigma_sweep_policies=[]), root).choose_sigma(run)
+    assert sigma == POLICY_TYPES["smolvla"].sigma and "no pfd-choose-sigma result" in info["rule"]
+    choice = {"sigma": 0.37, "where": "inside", "tolerance": 0.05, "rows": [], "settings": {}}
+    (tmp_path / "sigma_rule.json").write_text(json.dumps({"policy": run.name, "suite": "mw4", "results": [],
+                                                          "choice": choice}))
+    bench = _bench(config.replace(sigma="rule", sigma_rule={run.name: str(tmp_path)}, sigma_sweep_policies=[]), root)
+    sigma, info = bench.choose_sigma(run)
+    assert sigma == 0.37 and "label-free rule" in info["rule"] and info["sigma_rule"]["source"].endswith(".json")
+    # another policy's result is refused, not used
+    (tmp_path / "sigma_rule.json").write_text(json.dumps({"policy": "act_mw4", "suite": "mw4", "choice": choice}))
+    with pytest.raises(ValueError, match="not for"):
+        bench.choose_sigma(run)
+    assert _sigma("rule") == "rule" and _paths("a=/x, b=y") == {"a": "/x", "b": "y"}
+    with pytest.raises(ValueError, match="sigma must be a float or one of"):
+        config.replace(sigma="rules").validate()
+
+
 def test_fixed_length_runs_every_episode_to_the_limit_and_reports_what_follows_success(tmp_path):
     config = MINI.replace(fixed_length=True, methods=["pfd"], k_ablation=[], sigma=0.1, sigma_sweep_policies=[],
                           sigma_sensitivity=False, figures=False, shifts=["none", "pos"])
@@ -525,6 +549,51 @@ def test_worker_processes_exit_when_the_benchmark_process_is_killed(tmp_path):
                 alive.discard(pid)
         time.sleep(0.2)
     assert not alive, f"workers {sorted(alive)} still running after their parent was killed"
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="the parent's state is read from /proc (Linux)")
+def test_worker_processes_exit_when_the_benchmark_process_main_thread_is_gone(tmp_path):
+    """Seen after a SIGTERM: pfd-bench's main thread had exited (the process a zombie, 'Z' in ps) while another
+    of its threads lived on, so its workers were not reparented and computed on; they must exit then too."""
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "parent.py"
+    script.write_text(
+        "import ctypes, multiprocessing, os, threading, time\n"
+        "from concurrent.futures import ProcessPoolExecutor\n"
+        "from pfd_gym.bench.executor import _init_pool_worker\n"
+        "if __name__ == '__main__':\n"
+        "    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context('spawn'),\n"
+        "                               initializer=_init_pool_worker, initargs=(os.getpid(), 0.2))\n"
+        "    futures = [pool.submit(time.sleep, 120) for _ in range(2)]\n"
+        "    while len(pool._processes) < 2: time.sleep(0.1)\n"
+        "    time.sleep(1)\n"
+        "    print(' '.join(str(p) for p in pool._processes), flush=True)\n"
+        "    threading.Thread(target=time.sleep, args=(120,), daemon=True).start()\n"
+        "    ctypes.CDLL(None).pthread_exit(None)  # the main thread alone ends: the process lives on as 'Z'\n"
+    )
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    try:
+        pids = [int(p) for p in parent.stdout.readline().split()]
+        assert len(pids) == 2
+        deadline = time.monotonic() + 30
+        alive = set(pids)
+        while alive and time.monotonic() < deadline:
+            for pid in list(alive):
+                try:
+                    with open(f"/proc/{pid}/stat") as f:
+                        if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                            alive.discard(pid)
+                except FileNotFoundError:
+                    alive.discard(pid)
+            time.sleep(0.2)
+        assert parent.poll() is None  # the parent's other thread still runs: no reparenting happened
+        assert not alive, f"workers {sorted(alive)} still running after their parent's main thread ended"
+    finally:
+        parent.kill()
+        parent.wait()
 
 
 def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_tables(mini, tmp_path):

@@ -121,6 +121,10 @@ def test_run_evaluates_base_and_variants_on_the_same_seeds_and_resumes(checkpoin
     _check_run(tmp_path, data)
     assert [r["sigma"] for r in report["rows"]] == [0.01, 3.0]
     assert report["markdown"] == (tmp_path / "sigma_rule.md").read_text().rstrip("\n")
+    # the finished run stores its choice, which pfd-bench --sigma rule reads back
+    choice = sigma_rule.load_choice(tmp_path, str(checkpoint))
+    assert choice["sigma"] == report["sigma"] and choice["rows"] == report["rows"]
+    assert choice["settings"]["num_variants"] == 3 and choice["settings"]["grid"] == [0.01, 3.0]
 
     def no_job(job):
         raise AssertionError("a finished job ran again")
@@ -139,3 +143,31 @@ def test_choose_sigma_console_script(checkpoint, tmp_path):
     assert done.returncode == 0, done.stderr[-3000:]
     assert "Chosen sigma" in done.stdout or "No sigma keeps" in done.stdout
     _check_run(tmp_path, json.loads((tmp_path / "sigma_rule.json").read_text()))
+
+
+@pytest.mark.parametrize("name, sigma", [("smolvla_mw4", 0.2), ("act_mw4", 0.1)])
+def test_shipped_choices_are_the_rule_applied_to_their_tables(name, sigma):
+    from pfd_gym.sigma_rule import shipped_choice
+
+    choice = shipped_choice(name)
+    assert choice["sigma"] == sigma and choice["policy"] == name
+    assert choose_sigma(choice["rows"], choice["tolerance"]) == (sigma, "inside")
+    for row in choice["rows"]:  # every drop is the base's success (all 80 episodes) minus the variants'
+        assert row["drop"] == pytest.approx(row["base_rate"] - row["rate"]) and row["drop_low"] <= row["drop"] <= row["drop_high"]
+    assert shipped_choice("smolvla_mw10") is None
+
+
+def test_load_choice_refuses_what_it_cannot_use(tmp_path):
+    from pfd_gym.sigma_rule import load_choice
+
+    with pytest.raises(FileNotFoundError, match="run pfd-choose-sigma"):
+        load_choice(tmp_path)
+    path = tmp_path / "sigma_rule.json"
+    path.write_text(json.dumps({"policy": "p", "suite": "mw4", "results": []}))
+    with pytest.raises(ValueError, match="incomplete"):
+        load_choice(path)
+    path.write_text(json.dumps({"policy": "p", "suite": "mw4", "choice": {"sigma": None, "where": "lower edge"}}))
+    with pytest.raises(ValueError, match="extended downward"):
+        load_choice(tmp_path)
+    with pytest.raises(ValueError, match="not for 'q'"):
+        load_choice(tmp_path, "q")

@@ -29,7 +29,7 @@ from ..envs import SHIFTS
 from ..scoring import AGGREGATES, REDUCTIONS
 from ..perturb.activation import DEFAULT_SIGMA as NOISE_SIGMA
 from ..perturb.policy_types import target_set_names
-from .config import METHODS, OPTIONAL_METHODS, PRESETS
+from .config import METHODS, OPTIONAL_METHODS, PRESETS, SIGMA_SETTINGS
 
 DEFAULT_HOME = Path(os.environ.get("PFD_GYM_BENCH", Path.home() / ".cache" / "pfd_gym" / "bench"))
 
@@ -55,11 +55,21 @@ def _strengths(text: str) -> dict[str, float]:
 
 
 def _sigma(text: str):
-    if text in ("auto", "preset"):
+    if text in SIGMA_SETTINGS:
         return text
     if "=" in text:
-        return {k: (v if v in ("auto", "preset") else float(v)) for k, v in (i.split("=", 1) for i in _csv(text))}
+        return {k: (v if v in SIGMA_SETTINGS else float(v)) for k, v in (i.split("=", 1) for i in _csv(text))}
     return float(text)
+
+
+def _paths(text: str) -> dict[str, str]:
+    out = {}
+    for item in _csv(text):
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip() or not value.strip():
+            raise argparse.ArgumentTypeError(f"expected POLICY=PATH[,POLICY=PATH...], got {item!r}")
+        out[key.strip()] = value.strip()
+    return out
 
 
 def _part(text: str) -> tuple[int, int]:
@@ -99,7 +109,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "at some step), which removes the episode-length confound")
     p.add_argument("--num-variants", type=int, help="K of every method")
     p.add_argument("--alpha", type=float)
-    p.add_argument("--sigma", type=_sigma, help="'auto' (the in-distribution sweep), 'preset' (the policy type's), a float, or policy=value,...")
+    p.add_argument("--sigma", type=_sigma, help="'rule' (the label-free rule's: --sigma-rule, else the shipped choice, "
+                   "else the preset), 'auto' (the in-distribution sweep), 'preset' (the policy type's), a float, "
+                   "or policy=value,...")
+    p.add_argument("--sigma-rule", type=_paths, metavar="POLICY=DIR",
+                   help="pfd-choose-sigma --out directories (or their sigma_rule.json) whose choice --sigma rule uses")
     p.add_argument("--sigma-grid", type=lambda t: [float(x) for x in _csv(t)], help="sigmas of the sweep, e.g. 0.05,0.1,0.2")
     p.add_argument("--sigma-sweep", type=_csv, help="policies to sweep sigma for ('' for none)")
     p.add_argument("--sigma-sensitivity", action=argparse.BooleanOptionalAction, default=None,
@@ -141,8 +155,9 @@ _FIELDS = {
     "policies": "policies", "suites": "suites", "tasks": "tasks", "shifts": "shifts", "strength": "strengths",
     "methods": "methods", "ref_per_task": "ref_per_task", "cal_per_task": "cal_per_task",
     "eval_per_task": "eval_per_task", "pool_max_per_task": "pool_max_per_task", "shard_size": "shard_size",
-    "max_episode_steps": "max_episode_steps", "num_variants": "num_variants", "alpha": "alpha", "sigma": "sigma", "sigma_grid": "sigma_grid",
-    "sigma_sweep": "sigma_sweep_policies", "sigma_sensitivity": "sigma_sensitivity", "k_ablation": "k_ablation", "monitor_seed": "monitor_seed",
+    "max_episode_steps": "max_episode_steps", "num_variants": "num_variants", "alpha": "alpha", "sigma": "sigma",
+    "sigma_rule": "sigma_rule", "sigma_grid": "sigma_grid", "sigma_sweep": "sigma_sweep_policies",
+    "sigma_sensitivity": "sigma_sensitivity", "k_ablation": "k_ablation", "monitor_seed": "monitor_seed",
     "label_rule": "label_rule", "fixed_length": "fixed_length",
     "aggregate": "aggregate", "aggregate_ablation": "aggregate_ablation", "reduce_ablation": "reduce_ablation",
     "target_ablation": "target_ablation", "noise_sigma": "noise_sigma",

@@ -44,6 +44,8 @@ VARIANCE_METHODS = ("pfd", "sampling", "activation_noise")
 #: the methods that perturb target layers, which ``target_ablation`` applies to
 TARGET_METHODS = ("pfd", "activation_noise")
 LABEL_RULES = ("env", "seed_parity")
+#: the named sigma settings (besides a float): see BenchConfig.sigma
+SIGMA_SETTINGS = ("rule", "auto", "preset")
 
 
 @dataclass
@@ -105,7 +107,10 @@ class BenchConfig:
     target_ablation: list[str] = field(default_factory=list)  # PFD's targets, e.g. ["preset", "expert", "vision", "all"]
     noise_sigma: float | None = None  # activation noise's sigma (None: its DEFAULT_SIGMA); another scale than PFD's
     alpha: float = 0.05
-    sigma: Any = "auto"  # "auto" (argmax of the in-distribution sweep), "preset" (the policy type's), a float, or {policy: ...}
+    # "rule" (the label-free rule's choice, pfd_gym.sigma_rule: `sigma_rule` or the shipped one, else the preset),
+    # "auto" (argmax of the in-distribution sweep), "preset" (the policy type's), a float, or {policy: ...}
+    sigma: Any = "auto"
+    sigma_rule: dict[str, str] = field(default_factory=dict)  # policy -> a pfd-choose-sigma --out (or its json)
     sigma_grid: dict[str, list[float]] | list[float] | None = None  # by policy type, or one for all; None: the policy type's (perturb.policy_types)
     sigma_sweep_policies: list[str] | None = None  # None: every policy
     sigma_sensitivity: bool = False  # also score the grid on the shifted sets (reported, never used to choose)
@@ -141,6 +146,10 @@ class BenchConfig:
             raise ValueError("pool_max_per_task must be at least ref_per_task + cal_per_task")
         if self.pool_max_per_task > SEEDS_PER_TASK or self.eval_per_task > SEEDS_PER_TASK:
             raise ValueError(f"at most {SEEDS_PER_TASK} seeds per task and set")
+        settings = self.sigma.values() if isinstance(self.sigma, dict) else [self.sigma]
+        for value in settings:
+            if isinstance(value, str) and value not in SIGMA_SETTINGS:
+                raise ValueError(f"sigma must be a float or one of {', '.join(SIGMA_SETTINGS)}, got {value!r}")
         if any(k < 2 for k in self.k_ablation):
             raise ValueError("every K of the ablation must be >= 2")
         for value in [self.aggregate, *self.aggregate_ablation]:

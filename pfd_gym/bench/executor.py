@@ -44,6 +44,22 @@ def in_part(rel: str, part: tuple[int, int] | None) -> bool:
     return int(hashlib.sha1(rel.encode()).hexdigest(), 16) % n == i
 
 
+def _parent_running(parent: int) -> bool:
+    """Whether ``parent`` is still this process's parent and has not exited.
+
+    A killed parent that nobody reaps (its own parent killed too, under an
+    init that does not reap) stays a zombie, and the child's ``getppid()``
+    still names it: on Linux its state in /proc says it exited.
+    """
+    if os.getppid() != parent:
+        return False
+    try:
+        with open(f"/proc/{parent}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] not in ("Z", "X")
+    except OSError:  # no /proc (not Linux): getppid() is all there is
+        return True
+
+
 def _init_pool_worker(parent: int, poll_seconds: float = 2.0) -> None:
     """A worker process's set-up, and a watchdog: it exits once its parent is gone.
 
@@ -56,7 +72,7 @@ def _init_pool_worker(parent: int, poll_seconds: float = 2.0) -> None:
     init_worker()
 
     def watch():
-        while os.getppid() == parent:
+        while _parent_running(parent):
             time.sleep(poll_seconds)
         os._exit(1)
 

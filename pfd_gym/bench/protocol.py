@@ -319,6 +319,8 @@ class Bench:
                 raw = [r[:n] for r, n in zip(self.raw_scores(run, spec, "none"), lengths)]
                 info["sweep"][repr(float(sigma))] = calibrate_and_evaluate(
                     cal, raw, failed, alpha=cfg.alpha, window=cfg.window, aggregate=cfg.aggregate)
+        if setting == "rule":
+            return self.rule_sigma(run, preset, info)
         if setting == "preset":
             return float(preset), {**info, "chosen": float(preset), "rule": f"the {run.type} preset"}
         if setting != "auto":
@@ -330,6 +332,24 @@ class Bench:
         best = max(aurocs.values())
         chosen = min(s for s, a in aurocs.items() if a == best)  # ties: the smallest sigma
         return chosen, {**info, "chosen": chosen, "rule": "argmax AUROC on the in-distribution (none) set"}
+
+    def rule_sigma(self, run: PolicyRun, preset: float, info: dict) -> tuple[float, dict]:
+        """The label-free rule's sigma (`pfd_gym.sigma_rule`): from ``config.sigma_rule`` or the shipped choice.
+
+        A policy without either gets its type's preset, and the results say so.
+        """
+        from ..sigma_rule import load_choice, shipped_choice
+
+        source = self.config.sigma_rule.get(run.name)
+        choice = load_choice(source, run.name) if source else shipped_choice(run.name)
+        if choice is None:
+            return float(preset), {**info, "chosen": float(preset),
+                                   "rule": f"the {run.type} preset (no pfd-choose-sigma result for {run.name}; "
+                                           f"--sigma-rule {run.name}=DIR gives one)"}
+        sigma = float(choice["sigma"])
+        rule = (f"pfd-choose-sigma's label-free rule on {choice['suite']}: the largest sigma whose variants keep the "
+                f"base policy's in-distribution success within {100 * choice['tolerance']:g} points")
+        return sigma, {**info, "chosen": sigma, "rule": rule, "sigma_rule": choice}
 
     def sweep_labels(self, run: PolicyRun) -> tuple[list[bool], list[int], dict] | None:
         """Failure labels and score lengths of the in-distribution set for the sigma sweep.
