@@ -7,10 +7,11 @@
 #   setsid nohup bash scripts/bench_ablations.sh > /dev/null 2>&1 < /dev/null &
 #
 # The first run starts from a copy of the full run's directory (its shards hard-linked), $FULL (made by
-# `pfd-bench --full --workers 2 --out $FULL`), so the recordings and the main tables' scores are
+# `pfd-bench --full --sigma $SIGMA --workers 2 --out $FULL`), so the recordings and the main tables' scores are
 # reused and $FULL itself is left as it is.
 # Runs at the lowest priority (nice 19, also its session's autogroup).
-# Log: $OUT.log. Settings (environment variables): FULL, OUT, WORKERS, STAGES (e.g. "1 2").
+# Log: $OUT.log. Settings (environment variables): FULL, OUT, WORKERS, STAGES (e.g. "1 2"), SIGMA (the
+# main tables' sigma; default the presets of the full run's day, 0.1 / 0.05, at which stage 1 was measured).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
@@ -19,6 +20,7 @@ FULL=${FULL:-$HOME/.cache/pfd_gym/bench/full_v4}
 OUT=${OUT:-$HOME/.cache/pfd_gym/bench/ablations}
 WORKERS=${WORKERS:-2}
 STAGES=${STAGES:-"1 2 3 4 5"}
+SIGMA=${SIGMA:-smolvla_mw4=0.1,act_mw4=0.05}
 export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE
 [ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
 exec 9> "$OUT.lock"
@@ -26,7 +28,7 @@ flock -n 9 || { echo "bench_ablations.sh: another instance holds $OUT.lock" >&2;
 log() { echo "[$(date -Is)] $*" >> "$OUT.log"; }
 
 if [ ! -d "$OUT" ]; then
-    [ -f "$FULL/results.json" ] || { echo "no full run in $FULL: run pfd-bench --full --out $FULL first" >&2; exit 1; }
+    [ -f "$FULL/results.json" ] || { echo "no full run in $FULL: run pfd-bench --full --sigma $SIGMA --out $FULL first" >&2; exit 1; }
     log "copying $FULL to $OUT (the shards as hard links: pfd-bench replaces a shard, never writes into one)"
     mkdir -p "$OUT.tmp"
     for entry in "$FULL"/*; do
@@ -48,9 +50,9 @@ for stage in 1 2 3 4 5; do
     # shellcheck disable=SC2206
     args+=(${stage_args[$((stage - 1))]})
     case " $STAGES " in *" $stage "*) ;; *) continue ;; esac
-    log "stage $stage: pfd-bench --full --out $OUT --workers $WORKERS ${args[*]}"
+    log "stage $stage: pfd-bench --full --sigma $SIGMA --out $OUT --workers $WORKERS ${args[*]}"
     rc=0
-    nice -n 19 "$BENCH" --full --out "$OUT" --workers "$WORKERS" "${args[@]}" >> "$OUT.log" 2>&1 || rc=$?
+    nice -n 19 "$BENCH" --full --sigma "$SIGMA" --out "$OUT" --workers "$WORKERS" "${args[@]}" >> "$OUT.log" 2>&1 || rc=$?
     log "stage $stage exited with status $rc"
     [ "$rc" -eq 0 ] || exit "$rc"
 done

@@ -38,7 +38,8 @@ run() {
     [ "$rc" -eq 0 ] || exit "$rc"
 }
 
-BENCH=("$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --out "$BENCH_OUT" --workers "$WORKERS")
+# sigma 0.1: the SmolVLA preset when these stages were measured (docs/benchmark.md); the preset is now 0.2
+BENCH=("$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --sigma 0.1 --out "$BENCH_OUT" --workers "$WORKERS")
 case " $STAGES " in *" 1 "*)
     run "${BENCH[@]}" --eval-per-task 50 --methods pfd,pca_kmeans,rnd
 ;; esac

@@ -219,8 +219,8 @@ STRENGTHS = {"pos": 1.0, "env": 1.0, "obj": 2.0}
 #: The README's command: one suite, the SmolVLA reference policy, small sets
 #: (reference 2 and calibration 5 per task: 20 calibration rollouts on mw4,
 #: the minimum of 19 for alpha = 0.05 plus one), 10 evaluation seeds per task
-#: and shift (40 per shift), sigma fixed at SmolVLA's preset, no sweep, no K
-#: ablation.
+#: and shift (40 per shift), sigma from the label-free rule (pfd_gym.sigma_rule;
+#: 0.2, the shipped choice for smolvla_mw4), no sweep, no K ablation.
 QUICK = BenchConfig(
     name="quick",
     policies=["smolvla_{suite}"],
@@ -229,7 +229,7 @@ QUICK = BenchConfig(
     ref_per_task=2,
     cal_per_task=5,
     eval_per_task=10,
-    sigma=0.1,
+    sigma="rule",
     sigma_sweep_policies=[],
     k_ablation=[],
 )
@@ -238,7 +238,7 @@ QUICK = BenchConfig(
 #: 5 reference and 13 calibration rollouts (52 calibration rollouts on mw4, so
 #: the conformal rank k = 51 is below N, as the paper's N = 50, k = 49) and 100
 #: evaluation seeds per shift (400 per shift; the paper has 500 per suite);
-#: sigma at each policy type's preset. The choice of sigma and the ablations
+#: sigma from the label-free rule (the shipped choices, else the policy type's preset). The ablations
 #: (K, targets, aggregation, reduction) are separate runs on the same recordings: a config
 #: with the same sets and ``eval_per_task`` <= 100 reuses every shard of this one, e.g.
 #: ``FULL.replace(aggregate_ablation=list(AGGREGATES), reduce_ablation=list(REDUCTIONS))``
@@ -251,7 +251,7 @@ FULL = BenchConfig(
     ref_per_task=5,
     cal_per_task=13,
     eval_per_task=100,
-    sigma="preset",
+    sigma="rule",
     sigma_sweep_policies=[],
     k_ablation=[],
 )

@@ -31,7 +31,7 @@ class PolicyType:
     """One lerobot policy family."""
 
     targets: str  # glob over module names: PFD's preset targets
-    sigma: float  # default perturbation scale
+    sigma: float  # default perturbation scale: pfd-choose-sigma's label-free rule on the type's reference policy
     sigma_grid: tuple[float, ...]  # the benchmark's sweep
     embedding_module: str | None  # its input is e_t (B, H, D) for PCA-KMeans and RND
     adapter: type[PolicyAdapter] = PolicyAdapter
@@ -94,7 +94,7 @@ DEFAULT_SIGMA_GRID = (0.02, 0.05, 0.1, 0.2, 0.5, 1.0)
 POLICY_TYPES: dict[str, PolicyType] = {
     "smolvla": PolicyType(
         targets=_SMOLVLA_TARGETS,
-        sigma=0.1,
+        sigma=0.2,  # the label-free rule on smolvla_mw4 (docs/sigma.md; pfd_gym/assets/sigma_rule)
         sigma_grid=DEFAULT_SIGMA_GRID,
         embedding_module="model.action_out_proj",
         adapter=SmolVLAAdapter,
@@ -103,6 +103,7 @@ POLICY_TYPES: dict[str, PolicyType] = {
             "vision": (TargetGroup(_SMOLVLA + "vlm.model.vision_model.encoder.layers.*.mlp.fc2"),),
         }),
     ),
+    # the paper's pi0.5 value: no trained pi0 here to run the rule on
     "pi0": PolicyType(_PI_TARGETS, sigma=0.6, sigma_grid=DEFAULT_SIGMA_GRID,
                       embedding_module="model.action_out_proj", adapter=PiAdapter, target_sets=_PI_SETS),
     "pi05": PolicyType(_PI_TARGETS, sigma=0.6, sigma_grid=DEFAULT_SIGMA_GRID,
@@ -110,7 +111,7 @@ POLICY_TYPES: dict[str, PolicyType] = {
     # ACT's transformers (encoder, decoder, VAE encoder) are sequence-first: (S, B, D) inside their layers.
     "act": PolicyType(
         targets=_ACT_TARGETS,
-        sigma=0.05,
+        sigma=0.1,  # the label-free rule on act_mw4 (docs/sigma.md; pfd_gym/assets/sigma_rule)
         sigma_grid=(0.01, 0.02, 0.05, 0.1, 0.2, 0.5),
         embedding_module="model.action_head",
         layouts=(("model.encoder.*", 1), ("model.decoder.*", 1), ("model.vae_encoder.*", 1)),
