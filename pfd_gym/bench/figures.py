@@ -126,6 +126,7 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
                     marker=".", color=f"C{i}", alpha=0.7, label=f"{key}: shifted sets, matched (sensitivity only)")
         used = float(run["sigma"])
         ax.axvline(used, color=f"C{i}", lw=0.8, alpha=0.5)
+    ax.axhline(0.5, color="black", lw=0.6, alpha=0.5, label="an uninformative score (0.5)")
     ax.set_xscale("log")
     ax.set_xlabel("sigma")
     ax.set_ylabel("AUROC")

@@ -1,0 +1,46 @@
+#!/usr/bin/env bash
+# Issue 13's questions for PFD on the first 25 evaluation seeds per task and shift (docs/benchmark.md,
+# "Issue 13 on 25 seeds"): the full configuration's sets (same pool, reference and calibration rollouts,
+# seeds and strengths) with a quarter of its evaluation rollouts and PFD only, so that recording and
+# every stage fit in one working session on 2 cores. Stage 0 records and scores the sigma sensitivity
+# (the main tables at the rule's sigma, --sigma rule); each later stage adds one question to the ones
+# before in the same --out, so it scores only its new shards, and its results.json is copied to
+# $OUT.stage<N>.json. Resumable: run it again and finished shards are reused.
+#
+#   setsid nohup bash scripts/bench_ablations_25.sh > /dev/null 2>&1 < /dev/null &
+#
+# Log: $OUT.log. Settings (environment variables): OUT, WORKERS, STAGES (e.g. "0 1").
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/.."
+
+BENCH=${BENCH:-.venv/bin/pfd-bench}
+OUT=${OUT:-$HOME/.cache/pfd_gym/bench/sigma_sens}
+WORKERS=${WORKERS:-2}
+STAGES=${STAGES:-"0 1 2 3 4"}
+export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE
+[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
+exec 9> "$OUT.lock"
+flock -n 9 || { echo "bench_ablations_25.sh: another instance holds $OUT.lock" >&2; exit 1; }
+log() { echo "[$(date -Is)] $*" >> "$OUT.log"; }
+
+base=(--full --methods pfd --eval-per-task 25 --sigma-sensitivity --sigma-grid 0.05,0.1,0.2)
+stage_args=(
+    ""                                                      # 0: the sigma sensitivity (question 1)
+    "--sigma-sweep smolvla_mw4,act_mw4"                     # 1: the paper's rule's sweep, time-budget labels
+    "--k-ablation 2,3,4,5,6,7,8"                            # 2: K (question 7)
+    "--target-ablation preset,expert,vision,decoder,all"    # 3: where to perturb (question 2)
+    "--reduce-ablation mean,normalized,position --aggregate-ablation padded_mean,mean,max"  # 4: questions 3-4
+)
+args=()
+for stage in 0 1 2 3 4; do
+    # shellcheck disable=SC2206
+    args+=(${stage_args[$stage]})
+    case " $STAGES " in *" $stage "*) ;; *) continue ;; esac
+    log "stage $stage: pfd-bench ${base[*]} ${args[*]} --workers $WORKERS --out $OUT"
+    rc=0
+    start=$(date +%s)
+    nice -n 19 "$BENCH" "${base[@]}" "${args[@]}" --workers "$WORKERS" --out "$OUT" >> "$OUT.log" 2>&1 || rc=$?
+    log "stage $stage exited with status $rc after $(( $(date +%s) - start )) s"
+    [ "$rc" -eq 0 ] || exit "$rc"
+    cp "$OUT/results.json" "$OUT.stage$stage.json"
+done
