@@ -118,8 +118,9 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
             auc = [r["auroc"] for r in sel["sweep"].values()]
             labels = sel.get("labels") or {"rule": "env", **sel.get("set", {})}
             why = "time-budget failures" if labels.get("rule") == "deadline" else "failures"
+            role = "chooses sigma" if str(sel.get("rule", "")).startswith("argmax") else "the paper's rule; not used"
             ax.plot(sig, auc, marker="o", color=f"C{i}",
-                    label=f"{key}: in-distribution ({labels.get('failures', '?')} {why}; chooses sigma)")
+                    label=f"{key}: in-distribution ({labels.get('failures', '?')} {why}; {role})")
         sens = run.get("sigma_sensitivity")
         if sens:
             ax.plot([float(s) for s in sens], [v["average"]["matched_auroc"] for v in sens.values()], ls="--",
