@@ -98,7 +98,7 @@ def k_ablation(results: dict, path: Path) -> Path | None:
     ax.set_xlabel("K (variants / samples)")
     ax.set_ylabel("AUROC (average over shifts)")
     ax.axhline(0.5, color="black", lw=0.6, alpha=0.5)
-    ax.set_xticks(ks)
+    ax.set_xticks(sorted(set(ks) | {int(k) for _, run in runs for per_k in run["k_ablation"].values() for k in per_k}))
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
     return _save(fig, path)
