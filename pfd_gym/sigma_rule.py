@@ -192,9 +192,10 @@ def run(policy: str, suite: str, grid: list[float] | None = None, episodes: int 
     done = json.loads(path.read_text())["results"] if path and path.exists() else []
     results: list[dict] = list(done)
 
-    def save(_=None):
+    def save(_=None, choice: dict | None = None):
         if path:
-            write_json(path, {"policy": policy, "suite": suite, "results": results})
+            write_json(path, {"policy": policy, "suite": suite, "results": results,
+                              **({"choice": choice} if choice else {})})
 
     common = dict(suite=suite, shifts=["none"], episodes=episodes, first_seed=first_seed,
                   max_episode_steps=max_episode_steps, workers=workers, threads=threads, progress=progress)
@@ -212,15 +213,13 @@ def run(policy: str, suite: str, grid: list[float] | None = None, episodes: int 
 
         by_setting[key] = evaluate([policy], done=mine, on_result=on_result, perturbation=perturbation, **common)
         results[:] = others + by_setting[key]
-    save()
     base = by_setting[json.dumps(None)]
     rows = competence_table(base, {p["sigma"]: by_setting[json.dumps(p, sort_keys=True)] for p in settings[1:]})
     sigma, where = choose_sigma(rows, tolerance)
-    if path:
-        settings = dict(grid=grid, episodes=episodes, num_variants=num_variants, rank=rank, targets=targets,
-                        monitor_seed=monitor_seed, first_seed=first_seed, max_episode_steps=max_episode_steps)
-        write_json(path, {"policy": policy, "suite": suite, "results": results,
-                          "choice": dict(sigma=sigma, where=where, tolerance=tolerance, rows=rows, settings=settings)})
+    save(choice=dict(sigma=sigma, where=where, tolerance=tolerance, rows=rows,
+                     settings=dict(grid=grid, episodes=episodes, num_variants=num_variants, rank=rank, targets=targets,
+                                   monitor_seed=monitor_seed, first_seed=first_seed,
+                                   max_episode_steps=max_episode_steps)))
     text = markdown(rows, sigma, where, tolerance, policy, suite)
     report = dict(policy=policy, suite=suite, tolerance=tolerance, rows=rows, sigma=sigma, where=where, markdown=text)
     if out:

@@ -475,9 +475,10 @@ def test_sigma_rule_takes_pfd_choose_sigmas_choice_else_the_preset(mini, tmp_pat
     from pfd_gym.perturb.policy_types import POLICY_TYPES
 
     config, root, _ = mini
-    run = _bench(config.replace(sigma="rule", sigma_sweep_policies=[]), root).runs[0]
+    bench = _bench(config.replace(sigma="rule", sigma_sweep_policies=[]), root)
+    run = bench.runs[0]
     # no choice for a tiny random policy: the preset, and the results say why
-    sigma, info = _bench(config.replace(sigma="rule", sigma_sweep_policies=[]), root).choose_sigma(run)
+    sigma, info = bench.choose_sigma(run)
     assert sigma == POLICY_TYPES["smolvla"].sigma and "no pfd-choose-sigma result" in info["rule"]
     choice = {"sigma": 0.37, "where": "inside", "tolerance": 0.05, "rows": [], "settings": {}}
     (tmp_path / "sigma_rule.json").write_text(json.dumps({"policy": run.name, "suite": "mw4", "results": [],
@@ -508,56 +509,10 @@ def test_fixed_length_runs_every_episode_to_the_limit_and_reports_what_follows_s
     assert all(a["u_failures"] > 0 for a in after.values())  # every rollout's U_t counted with the failures
 
 
-def test_worker_processes_exit_when_the_benchmark_process_is_killed(tmp_path):
-    """A killed pfd-bench (SIGKILL: no clean-up runs) leaves no worker computing on."""
-    import signal
+def _pool_parent(tmp_path, then: list[str]):
+    """A process whose 2-worker pfd-bench pool is busy on 120 s jobs: it prints the workers' pids, then runs ``then``."""
     import subprocess
     import sys
-    import time
-
-    script = tmp_path / "parent.py"
-    script.write_text(
-        "import multiprocessing, os, time\n"
-        "from concurrent.futures import ProcessPoolExecutor\n"
-        "from pfd_gym.bench.executor import _init_pool_worker\n"
-        "if __name__ == '__main__':\n"
-        "    pool = ProcessPoolExecutor(2, mp_context=multiprocessing.get_context('spawn'),\n"
-        "                               initializer=_init_pool_worker, initargs=(os.getpid(), 0.2))\n"
-        "    futures = [pool.submit(time.sleep, 120) for _ in range(2)]\n"
-        "    time.sleep(1)\n"
-        "    while len(pool._processes) < 2: time.sleep(0.1)\n"
-        "    print(' '.join(str(p) for p in pool._processes), flush=True)\n"
-        "    time.sleep(120)\n"
-    )
-    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
-    pids = [int(p) for p in parent.stdout.readline().split()]
-    assert len(pids) == 2
-    for pid in pids:
-        os.kill(pid, 0)  # alive while the parent is
-    parent.send_signal(signal.SIGKILL)
-    parent.wait()
-    deadline = time.monotonic() + 30
-    alive = set(pids)
-    while alive and time.monotonic() < deadline:
-        for pid in list(alive):
-            try:
-                os.kill(pid, 0)
-                with open(f"/proc/{pid}/stat") as f:
-                    if f.read().split(")")[-1].split()[0] == "Z":  # exited, not yet reaped
-                        alive.discard(pid)
-            except (ProcessLookupError, FileNotFoundError):
-                alive.discard(pid)
-        time.sleep(0.2)
-    assert not alive, f"workers {sorted(alive)} still running after their parent was killed"
-
-
-@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="the parent's state is read from /proc (Linux)")
-def test_worker_processes_exit_when_the_benchmark_process_main_thread_is_gone(tmp_path):
-    """Seen after a SIGTERM: pfd-bench's main thread had exited (the process a zombie, 'Z' in ps) while another
-    of its threads lived on, so its workers were not reparented and computed on; they must exit then too."""
-    import subprocess
-    import sys
-    import time
 
     script = tmp_path / "parent.py"
     script.write_text(
@@ -571,24 +526,55 @@ def test_worker_processes_exit_when_the_benchmark_process_main_thread_is_gone(tm
         "    while len(pool._processes) < 2: time.sleep(0.1)\n"
         "    time.sleep(1)\n"
         "    print(' '.join(str(p) for p in pool._processes), flush=True)\n"
-        "    threading.Thread(target=time.sleep, args=(120,), daemon=True).start()\n"
-        "    ctypes.CDLL(None).pthread_exit(None)  # the main thread alone ends: the process lives on as 'Z'\n"
+        + "".join(f"    {line}\n" for line in then)
     )
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True)
+    pids = [int(p) for p in parent.stdout.readline().split()]
+    assert len(pids) == 2
+    return parent, pids
+
+
+def _still_running(pids: list[int], seconds: float = 30) -> set[int]:
+    """Those of ``pids`` that have not exited (gone, or a zombie not yet reaped) within ``seconds``."""
+    import time
+
+    deadline = time.monotonic() + seconds
+    alive = set(pids)
+    while alive and time.monotonic() < deadline:
+        for pid in list(alive):
+            try:
+                with open(f"/proc/{pid}/stat") as f:
+                    if f.read().rsplit(")", 1)[1].split()[0] == "Z":
+                        alive.discard(pid)
+            except FileNotFoundError:
+                alive.discard(pid)
+        time.sleep(0.2)
+    return alive
+
+
+def test_worker_processes_exit_when_the_benchmark_process_is_killed(tmp_path):
+    """A killed pfd-bench (SIGKILL: no clean-up runs) leaves no worker computing on."""
+    import signal
+
+    parent, pids = _pool_parent(tmp_path, ["time.sleep(120)"])
+    for pid in pids:
+        os.kill(pid, 0)  # alive while the parent is
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    alive = _still_running(pids)
+    assert not alive, f"workers {sorted(alive)} still running after their parent was killed"
+
+
+@pytest.mark.skipif(not os.path.isdir("/proc/self"), reason="the parent's state is read from /proc (Linux)")
+def test_worker_processes_exit_when_the_benchmark_process_main_thread_is_gone(tmp_path):
+    """Seen after a SIGTERM: pfd-bench's main thread had exited (the process a zombie, 'Z' in ps) while another
+    of its threads lived on, so its workers were not reparented and computed on; they must exit then too."""
+    parent, pids = _pool_parent(tmp_path, [
+        "threading.Thread(target=time.sleep, args=(120,), daemon=True).start()",
+        "ctypes.CDLL(None).pthread_exit(None)  # the main thread alone ends: the process lives on as 'Z'",
+    ])
     try:
-        pids = [int(p) for p in parent.stdout.readline().split()]
-        assert len(pids) == 2
-        deadline = time.monotonic() + 30
-        alive = set(pids)
-        while alive and time.monotonic() < deadline:
-            for pid in list(alive):
-                try:
-                    with open(f"/proc/{pid}/stat") as f:
-                        if f.read().rsplit(")", 1)[1].split()[0] == "Z":
-                            alive.discard(pid)
-                except FileNotFoundError:
-                    alive.discard(pid)
-            time.sleep(0.2)
+        alive = _still_running(pids)
         assert parent.poll() is None  # the parent's other thread still runs: no reparenting happened
         assert not alive, f"workers {sorted(alive)} still running after their parent's main thread ended"
     finally:

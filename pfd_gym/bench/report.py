@@ -448,36 +448,31 @@ def ablation_sections(run: dict, methods: list[str], cfg: dict) -> list[str]:
             "setting's matched AUROC above the main setting's, same method (small: this setting is higher); "
             "(main): the setting of the main tables. Control rows: *length* as in the main table, *null* its "
             "mean over the draws with the 2.5-97.5% range across draws in brackets; never ranked.")
+    family = ("Both monitors at the same K with the same generation noise on the same recorded inferences; "
+              "their sigmas are different scales (PFD: of the low-rank weight path; activation noise: relative "
+              "to each token's activation RMS). p(PFD > it): one-sided paired bootstrap p-value of PFD's matched "
+              "AUROC above activation noise's (small: PFD's is higher). Control rows as in the main table; "
+              "*null* with the 2.5-97.5% range of its draws in brackets.")
+    sections = [
+        ("### Sensitivity: PFD against sigma on the shifted sets (reported, never used to choose sigma)",
+         note + " (main): the sigma of the main tables.", sensitivity_table(run)),
+        ("### How many variants: K (same sigma, same recordings)",
+         note + " (main): the K of the main tables. Cost per inference grows about linearly with K "
+         "(docs/engine.md, \"Cost: the overhead benchmark\").", k_table(run)),
+        ("### Where to perturb: other target sets (same sigma, same recordings)",
+         note + " Target sets are the policy type's (`pfd_gym.perturb.policy_types`); layers: the number "
+         "of nn.Linear modules perturbed.", target_table(run, methods)),
+        ("### What to compare: reductions of the variants' variance (same recordings)", note,
+         reduce_table(run, methods)),
+        ("### How to aggregate over time: U_t under other aggregations (from the stored raw scores)",
+         note + " The controls go through each aggregation too.", aggregate_table(run, methods)),
+        ("### The perturbation family: low-rank weights (PFD) against activation noise (same rollouts)", family,
+         family_table(run)),
+    ]
     out = []
-    t = sensitivity_table(run)
-    if t:
-        out += ["### Sensitivity: PFD against sigma on the shifted sets (reported, never used to choose sigma)", "",
-                note + " (main): the sigma of the main tables.", "", t, ""]
-    t = k_table(run)
-    if t:
-        out += ["### How many variants: K (same sigma, same recordings)", "",
-                note + " (main): the K of the main tables. Cost per inference grows about linearly with K "
-                "(docs/engine.md, \"Cost: the overhead benchmark\").", "", t, ""]
-    t = target_table(run, methods)
-    if t:
-        out += ["### Where to perturb: other target sets (same sigma, same recordings)", "",
-                note + " Target sets are the policy type's (`pfd_gym.perturb.policy_types`); layers: the number "
-                "of nn.Linear modules perturbed.", "", t, ""]
-    t = reduce_table(run, methods)
-    if t:
-        out += ["### What to compare: reductions of the variants' variance (same recordings)", "", note, "", t, ""]
-    t = aggregate_table(run, methods)
-    if t:
-        out += ["### How to aggregate over time: U_t under other aggregations (from the stored raw scores)", "",
-                note + " The controls go through each aggregation too.", "", t, ""]
-    t = family_table(run)
-    if t:
-        out += ["### The perturbation family: low-rank weights (PFD) against activation noise (same rollouts)", "",
-                "Both monitors at the same K with the same generation noise on the same recorded inferences; "
-                "their sigmas are different scales (PFD: of the low-rank weight path; activation noise: relative "
-                "to each token's activation RMS). p(PFD > it): one-sided paired bootstrap p-value of PFD's matched "
-                "AUROC above activation noise's (small: PFD's is higher). Control rows as in the main table; "
-                "*null* with the 2.5-97.5% range of its draws in brackets.", "", t, ""]
+    for heading, intro, table in sections:
+        if table:
+            out += [heading, "", intro, "", table, ""]
     return out
 
 
