@@ -9,7 +9,10 @@
 #
 #   setsid nohup bash scripts/bench_ablations_25.sh > /dev/null 2>&1 < /dev/null &
 #
-# Log: $OUT.log. Settings (environment variables): OUT, WORKERS, STAGES (e.g. "0 1").
+# Log: $OUT.log. Settings (environment variables): OUT, WORKERS, STAGES (e.g. "0 1"), and CUMULATIVE
+# (default 1; 0: a stage adds only its own question to stage 0's, so that on a machine without the
+# earlier stages' shards, e.g. STAGES="0 4" CUMULATIVE=0, it does not re-score them; its results.json
+# then holds stage 0's tables and its own).
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
 
@@ -33,6 +36,7 @@ stage_args=(
 )
 args=()
 for stage in 0 1 2 3 4; do
+    [ "${CUMULATIVE:-1}" = 1 ] || args=()
     # shellcheck disable=SC2206
     args+=(${stage_args[$stage]})
     case " $STAGES " in *" $stage "*) ;; *) continue ;; esac

@@ -416,6 +416,34 @@ def test_the_held_out_false_alarm_rate_counts_in_distribution_successes_above_th
         assert (fa["flagged"], fa["num_rollouts"]) == (flagged, len(held)) and fa["low"] <= fa["rate"] <= fa["high"]
 
 
+def test_the_positive_control_compares_first_inference_scores_shifted_against_in_distribution(mini):
+    """shift_detection by hand: the AUROC of u_0 (shifted rollouts against the `none` set's; failures
+    against successes), with its interval around it and the null range of i.i.d. scores around 1/2."""
+    from conftest import auroc_by_hand
+
+    config, root, results = mini
+    bench = _bench(config, root)
+    run = bench.runs[0]  # one task: pairs within a task are every pair
+    detection = results["policies"][KEY]["shift_detection"]
+    assert set(detection) == set(results["policies"][KEY]["methods"])
+    for method, per_shift in detection.items():
+        spec = results["policies"][KEY]["methods"][method]["spec"]
+        reference = [u[0] for u in bench.raw_scores(run, spec, "none")]
+        assert set(per_shift) == {"pos", "env", "obj"}
+        for shift, got in per_shift.items():
+            u0 = [u[0] for u in bench.raw_scores(run, spec, shift)]
+            failed = [not m.success for m in run.sets[shift]]
+            assert got["shift"]["auroc"] == pytest.approx(
+                auroc_by_hand(u0 + reference, [True] * len(u0) + [False] * len(reference)))
+            assert got["failure"]["auroc"] == pytest.approx(auroc_by_hand(u0, failed))
+            for e in got.values():
+                lo, hi = e["ci"]
+                assert lo <= e["auroc"] <= hi
+                nlo, nhi = e["null_range"]
+                assert 0 <= nlo <= 0.5 <= nhi <= 1
+    assert "does u see the shift at the first inference" in (root / "results.md").read_text()
+
+
 def test_every_auroc_has_a_bootstrap_interval_and_pfd_a_paired_p_value_against_each_method(mini):
     config, root, results = mini
     run = results["policies"][KEY]
@@ -698,7 +726,7 @@ def _json(value) -> str:
 RESULT_KEYS = {"policies", "config", "timing", "paper", "command", "figures"}
 POLICY_KEYS = {"policy", "suite", "tasks", "policy_type", "stochastic", "fingerprint", "image_size", "sigma",
                "sigma_selection", "methods", "controls", "not_applicable", "k_ablation", "sets", "pfd_beats",
-               "sigma_sensitivity", "curves", "shifts"}
+               "sigma_sensitivity", "curves", "shifts", "shift_detection"}
 
 
 def test_the_default_configuration_keeps_its_results_keys_and_methods(mini):

@@ -264,6 +264,49 @@ class Bench:
                                         alpha=self.config.alpha, window=self.config.window,
                                         aggregate=self.config.aggregate)
 
+    def shift_detection(self, run: PolicyRun, main: dict[str, dict], shifts: list[str]) -> dict[str, dict]:
+        """The positive control: does a method's u at a rollout's first inference see the shift, and the failure?
+
+        Only the first inference counts, so episode length plays no part.  Per
+        method and shifted set: ``shift``, the AUROC of u_0 with the shifted
+        set's rollouts as positives against the ``none`` set's, pairs within a
+        task (:func:`pfd_gym.metrics.matched_auroc` on one-step traces); and
+        ``failure``, the same with the shifted set's failures against its
+        successes.  Each as ``{"auroc", "ci", "null_range"}``: the 95% bootstrap
+        interval and the 2.5-97.5% range of ``config.null_draws`` i.i.d. scores
+        through the same path.  ``{method: {shift: {"shift": ..., "failure": ...}}}``.
+        """
+        from ..controls import null_control
+        from ..metrics import bootstrap_ci, matched_auroc
+
+        cfg = self.config
+
+        def first(traces):
+            return [np.asarray(t, dtype=float).ravel()[:1] for t in traces]
+
+        def entry(u0, positive, groups):
+            metric = lambda u, f, g: matched_auroc(u, f, g, window=None)  # noqa: E731
+            value, low, high = bootstrap_ci(metric, u0, positive, groups, n_boot=cfg.n_boot, seed=0)
+            null = [metric(draw, positive, groups) for draw in null_control(u0, cfg.null_draws, seed=0)]
+            return {"auroc": value, "ci": [low, high],
+                    "null_range": [float(np.nanquantile(null, 0.025)), float(np.nanquantile(null, 0.975))]}
+
+        out: dict[str, dict] = {}
+        for name, spec in main.items():
+            reference = first(self.raw_scores(run, spec, "none"))
+            ref_groups = [m.shard.task for m in run.sets["none"]]
+            per_shift = {}
+            for shift in shifts:
+                members = run.sets[shift]
+                u0 = first(self.raw_scores(run, spec, shift))
+                groups = [m.shard.task for m in members]
+                per_shift[shift] = {
+                    "shift": entry(u0 + reference, [True] * len(u0) + [False] * len(reference), groups + ref_groups),
+                    "failure": entry(u0, [not m.success for m in members], groups),
+                }
+            out[name] = per_shift
+        return out
+
     def controls(self, run: PolicyRun, spec: dict, shifts: list[str],
                  aggregate: str | None = None) -> dict[str, dict[str, dict]]:
         """The `length` and `null` rows (docs/method.md item 10) on the rollouts of ``spec``, same path.
@@ -414,6 +457,8 @@ class Bench:
         if "none" in shifts:
             for name, spec in main.items():
                 result["methods"][name]["false_alarm"] = self.false_alarm(run, spec)
+            if shifted != ["none"]:
+                result["shift_detection"] = self.shift_detection(run, main, shifted)
         if cfg.sigma_sensitivity and "pfd" in main:
             result["sigma_sensitivity"] = self.sigma_sensitivity(run, main, shifted)
         if cfg.aggregate_ablation and "pfd" in main:

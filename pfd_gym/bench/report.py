@@ -226,6 +226,27 @@ def interval_table(run: dict, methods: list[str]) -> str:
     return "\n".join(lines)
 
 
+def shift_detection_table(run: dict, methods: list[str]) -> str | None:
+    """Per method and shifted set: u at the first inference against the shift and against the failure."""
+    detection = run.get("shift_detection")
+    if not detection:
+        return None
+    shifts = [s for s in run["shifts"] if any(s in per for per in detection.values())]
+    header = ["method"] + [f"{s} {k}" for s in shifts for k in ("shift AUROC [95%] (null range)",
+                                                                 "failure AUROC [95%] (null range)")]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for m in [m for m in methods if m in detection]:
+        cells = [METHOD_LABELS.get(m, m)]
+        for s in shifts:
+            for key in ("shift", "failure"):
+                e = detection[m].get(s, {}).get(key, {})
+                lo, hi = e.get("ci", [None, None])
+                nlo, nhi = e.get("null_range", [None, None])
+                cells.append(f"{_fmt(e.get('auroc'))} [{_fmt(lo)}, {_fmt(hi)}] ({_fmt(nlo)}-{_fmt(nhi)})")
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def false_alarm_table(run: dict, methods: list[str]) -> str | None:
     """Per method: the share of held-out in-distribution successes the conformal threshold flags, with its 95% interval."""
     rows = [(m, run["methods"][m].get("false_alarm")) for m in methods if m in run["methods"]]
@@ -559,6 +580,15 @@ def markdown(results: dict, command: str | None = None) -> str:
         if t:
             out += ["### Conformal false alarms on held-out in-distribution successes (at most alpha up to "
                     "sampling error)", "", t, ""]
+        t = shift_detection_table(run, methods)
+        if t:
+            out += ["### The positive control: does u see the shift at the first inference, and the failure?", "",
+                    "u at each rollout's first inference only, so episode length plays no part. *shift AUROC*: "
+                    "the shifted set's rollouts against the in-distribution `none` set's; *failure AUROC*: the "
+                    "shifted set's failures against its successes; pairs within a task in both. 95% bootstrap "
+                    "interval in brackets; in parentheses the 2.5-97.5% range of an i.i.d. score through the "
+                    "same path. A method can see a shift (first column) without telling which shifted rollouts "
+                    "will fail (second).", "", t, ""]
         t = after_success_table(run)
         if t:
             out += ["### After success (fixed-length episodes run on to the time limit)", "", t, ""]
