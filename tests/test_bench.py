@@ -670,6 +670,16 @@ def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_
         assert set(red[reduce]["pfd"]["pvalue_vs_main"]) == set(shifted)
         raw = bench.raw_scores(member_run, spec, "pos")
         assert all(np.isfinite(u).all() for u in raw)
+        # how close the reduction orders u_t to the main one: Spearman's rho over every inference, by hand
+        from scipy.stats import rankdata
+
+        ours = np.concatenate([u for s in shifted for u in bench.raw_scores(member_run, spec, s)])
+        theirs = np.concatenate([u for s in shifted for u in bench.raw_scores(member_run, main_spec, s)])
+        rho = np.corrcoef(rankdata(ours), rankdata(theirs))[0, 1]
+        assert red[reduce]["pfd"]["rank_correlation_vs_main"] == pytest.approx(rho)
+    assert red["mean"]["pfd"]["rank_correlation_vs_main"] == pytest.approx(1.0)
+    spread = red["normalized"]["pfd"]["action_spread"]
+    assert len(spread) == 4 and all(x > 0 for x in spread) and "action_spread" not in red["position"]["pfd"]
 
     # issue 13 point 2: PFD with the policy type's other target sets; ACT's "decoder" is not SmolVLA's
     from pfd_gym.bench.policies import load_policy

@@ -525,14 +525,32 @@ class Bench:
     def reduce_ablation(self, run: PolicyRun, main: dict[str, dict], sigma: float, shifts: list[str]) -> dict[str, dict]:
         """PFD and Sampling (and activation noise) re-scored with each ``reduce`` of ``config.reduce_ablation``.
 
-        On the same recordings; per reduction and method as :meth:`rescore`.
-        ``"normalized"`` fits the action spread on the reference set first.
+        On the same recordings; per reduction and method as :meth:`rescore`, with
+        ``rank_correlation_vs_main`` (Spearman's, over every u_t of the shifted
+        sets, against the main table's reduction) and, for ``"normalized"``,
+        the ``action_spread`` it fitted on the reference set.
         """
         from .config import VARIANCE_METHODS
 
+        from scipy.stats import spearmanr
+
+        from .store import read_pickle
+
         specs = {(r, m): self.spec(run, m, sigma=sigma, reduce=r)
                  for r in self.config.reduce_ablation for m in VARIANCE_METHODS if m in main}
-        return self.rescore(run, main, specs, shifts, f"reduce ablation {run.name}")
+        out = self.rescore(run, main, specs, shifts, f"reduce ablation {run.name}")
+
+        def every_u(spec):
+            return np.concatenate([np.ravel(u) for s in shifts for u in self.raw_scores(run, spec, s)])
+
+        # a reduction that orders the u_t as the main one does cannot change an AUROC: say how close they are
+        for (r, m), spec in specs.items():
+            entry = out[r][m]
+            entry["rank_correlation_vs_main"] = float(spearmanr(every_u(spec), every_u(main[m])).statistic)
+            if self.needs_fit(spec):
+                spread = read_pickle(self.root / self.fit_job(run, spec).rel).get("action_spread_")
+                entry["action_spread"] = None if spread is None else [float(x) for x in np.ravel(spread)]
+        return out
 
     def target_ablation(self, run: PolicyRun, main: dict[str, dict], sigma: float, shifts: list[str]) -> dict[str, dict]:
         """PFD (and activation noise) re-scored with each named target set of ``config.target_ablation``.

@@ -432,7 +432,14 @@ def reduce_table(run: dict, methods: list[str]) -> str | None:
     if not ablation:
         return None
     rows = _setting_rows(ablation, methods, lambda m, r: f"{METHOD_LABELS.get(m, m)}, reduce={r}")
-    return _ablation_table(run, rows + _control_rows(run.get("controls", {})))
+    table = _ablation_table(run, rows + _control_rows(run.get("controls", {})),
+                            ("rank correlation of u_t with the main's", lambda e: _fmt(e.get("rank_correlation_vs_main"))
+                             if "rank_correlation_vs_main" in e else ""))
+    spreads = [(m, e["action_spread"]) for per in ablation.values() for m, e in per.items() if e.get("action_spread")]
+    if spreads:
+        table += "\n\nAction spread per dimension on the reference set (what `normalized` divides by): " + "; ".join(
+            f"{METHOD_LABELS.get(m, m)} " + ", ".join(f"{x:.3f}" for x in spread) for m, spread in spreads) + "."
+    return table
 
 
 def aggregate_table(run: dict, methods: list[str]) -> str | None:
