@@ -9,7 +9,8 @@
 #
 #   setsid nohup bash scripts/bench_ablations_25.sh > /dev/null 2>&1 < /dev/null &
 #
-# Log: $OUT.log. Settings (environment variables): OUT, WORKERS, STAGES (e.g. "0 1"), and CUMULATIVE
+# Log: $OUT.log. Settings (environment variables): OUT, WORKERS, STAGES (e.g. "0 1"), GRID (the
+# sensitivity's sigmas, default 0.05,0.1,0.2; the docs' wider curve: GRID=0.02,0.05,0.1,0.2,0.5), and CUMULATIVE
 # (default 1; 0: a stage adds only its own question to stage 0's, so that on a machine without the
 # earlier stages' shards, e.g. STAGES="0 4" CUMULATIVE=0, it does not re-score them; its results.json
 # then holds stage 0's tables and its own).
@@ -20,13 +21,14 @@ BENCH=${BENCH:-.venv/bin/pfd-bench}
 OUT=${OUT:-$HOME/.cache/pfd_gym/bench/sigma_sens}
 WORKERS=${WORKERS:-2}
 STAGES=${STAGES:-"0 1 2 3 4"}
+GRID=${GRID:-0.05,0.1,0.2}
 export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE
 [ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
 exec 9> "$OUT.lock"
 flock -n 9 || { echo "bench_ablations_25.sh: another instance holds $OUT.lock" >&2; exit 1; }
 log() { echo "[$(date -Is)] $*" >> "$OUT.log"; }
 
-base=(--full --methods pfd --eval-per-task 25 --sigma-sensitivity --sigma-grid 0.05,0.1,0.2)
+base=(--full --methods pfd --eval-per-task 25 --sigma-sensitivity --sigma-grid "$GRID")
 stage_args=(
     ""                                                      # 0: the sigma sensitivity (question 1)
     "--sigma-sweep smolvla_mw4,act_mw4"                     # 1: the paper's rule's sweep, time-budget labels

@@ -111,8 +111,10 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
         return None
     plt = _plt()
     fig, ax = plt.subplots(figsize=(5.2, 3.4), dpi=120)
+    ticks: set[float] = set()
     for i, (key, run) in enumerate(runs):
         sel = run["sigma_selection"]
+        ticks.update(float(s) for s in {**sel.get("sweep", {}), **(run.get("sigma_sensitivity") or {})})
         if sel.get("sweep"):
             sig = [float(s) for s in sel["sweep"]]
             auc = [r["auroc"] for r in sel["sweep"].values()]
@@ -129,6 +131,9 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
         ax.axvline(used, color=f"C{i}", lw=0.8, alpha=0.5)
     ax.axhline(0.5, color="black", lw=0.6, alpha=0.5, label="an uninformative score (0.5)")
     ax.set_xscale("log")
+    # the grid's own values as the ticks: the log axis' minor labels (2x10^-2, 3x10^-2, ...) overlap
+    ax.set_xticks(sorted(ticks), [f"{t:g}" for t in sorted(ticks)])
+    ax.xaxis.set_minor_formatter(plt.NullFormatter())
     ax.set_xlabel("sigma")
     ax.set_ylabel("AUROC")
     ax.set_title("PFD AUROC against sigma (vertical line: the sigma used)", fontsize=8)
