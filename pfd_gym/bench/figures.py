@@ -114,7 +114,7 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
     ticks: set[float] = set()
     for i, (key, run) in enumerate(runs):
         sel = run["sigma_selection"]
-        ticks.update(float(s) for s in {**sel.get("sweep", {}), **(run.get("sigma_sensitivity") or {})})
+        ticks.update(float(s) for s in [*sel.get("sweep", {}), *(run.get("sigma_sensitivity") or {})])
         if sel.get("sweep"):
             sig = [float(s) for s in sel["sweep"]]
             auc = [r["auroc"] for r in sel["sweep"].values()]

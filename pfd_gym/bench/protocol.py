@@ -530,10 +530,9 @@ class Bench:
         sets, against the main table's reduction) and, for ``"normalized"``,
         the ``action_spread`` it fitted on the reference set.
         """
-        from .config import VARIANCE_METHODS
-
         from scipy.stats import spearmanr
 
+        from .config import VARIANCE_METHODS
         from .store import read_pickle
 
         specs = {(r, m): self.spec(run, m, sigma=sigma, reduce=r)
@@ -544,9 +543,10 @@ class Bench:
             return np.concatenate([np.ravel(u) for s in shifts for u in self.raw_scores(run, spec, s)])
 
         # a reduction that orders the u_t as the main one does cannot change an AUROC: say how close they are
+        main_u = {m: every_u(main[m]) for _, m in specs}
         for (r, m), spec in specs.items():
             entry = out[r][m]
-            entry["rank_correlation_vs_main"] = float(spearmanr(every_u(spec), every_u(main[m])).statistic)
+            entry["rank_correlation_vs_main"] = float(spearmanr(every_u(spec), main_u[m]).statistic)
             if self.needs_fit(spec):
                 spread = read_pickle(self.root / self.fit_job(run, spec).rel).get("action_spread_")
                 entry["action_spread"] = None if spread is None else [float(x) for x in np.ravel(spread)]
