@@ -60,7 +60,8 @@ def settings_for(monitor, window: int, aggregate: str = "padded_mean") -> dict[s
 
 #: settings that records written before they existed lack: those records were made at these values
 #: (the paper's), so a missing key reads as its value here rather than refusing every older record
-ADDED_SETTINGS: dict[str, Any] = {"aggregate": "padded_mean", "reduce": "mean", "position_dims": list(POSITION_DIMS)}
+ADDED_SETTINGS: dict[str, Any] = {"aggregate": "padded_mean", "reduce": "mean", "position_dims": list(POSITION_DIMS),
+                                  "baseline": None}
 
 
 @dataclass

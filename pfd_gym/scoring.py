@@ -14,7 +14,7 @@ ArrayLike = np.ndarray | torch.Tensor
 #: what a variance score compares (``reduce``); the first is the paper's (docs/method.md, item 5)
 REDUCTIONS = ("mean", "normalized", "position")
 #: how raw scores become U_t (``aggregate``); the first is the paper's (docs/method.md, item 6)
-AGGREGATES = ("padded_mean", "mean", "max")
+AGGREGATES = ("padded_mean", "mean", "max", "running_mean")
 #: the action dimensions ``reduce="position"`` keeps: Meta-World's end-effector deltas (x, y, z), not the gripper
 POSITION_DIMS = (0, 1, 2)
 
@@ -120,7 +120,10 @@ def sliding_window(u: ArrayLike, window: int = 5, aggregate: str = "padded_mean"
       raw scores exist yet;
     - ``"mean"``: the mean of the u_tau that exist, ``sum / min(t, T_w)``;
     - ``"max"``: ``U_t = max of u_tau`` (max pooling).  Then U_max = max_t u_t
-      and the first alarm is the first u_t above the threshold, whatever T_w.
+      and the first alarm is the first u_t above the threshold, whatever T_w;
+    - ``"running_mean"``: ``U_t = (1/t) * sum of u_1..u_t``, the mean of every
+      raw score so far, whatever T_w (for baseline-relative scores, whose
+      evidence accumulates over the episode: `pfd_gym.baseline`).
 
     Example:
         >>> sliding_window(np.array([1.0, 1.0, 1.0, 4.0]), window=2)
@@ -129,12 +132,17 @@ def sliding_window(u: ArrayLike, window: int = 5, aggregate: str = "padded_mean"
         array([1. , 1. , 1. , 2.5])
         >>> sliding_window(np.array([3.0, 1.0, 1.0, 4.0]), window=2, aggregate="max")
         array([3., 3., 1., 4.])
+        >>> sliding_window(np.array([3.0, 1.0, 2.0, 6.0]), window=2, aggregate="running_mean")
+        array([3., 2., 2., 3.])
     """
     check_option("aggregate", aggregate, AGGREGATES)
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
     if u.ndim != 1:
         raise ValueError(f"sliding_window expects a 1-D sequence of raw scores, got shape {tuple(u.shape)}")
+    if aggregate == "running_mean":
+        window = max(len(u), 1)  # the mean of the u_tau that exist, over the whole episode so far
+        aggregate = "mean"
     if isinstance(u, torch.Tensor):
         if aggregate == "max":
             if not len(u):
@@ -178,11 +186,11 @@ class RunningWindow:
 
     def push(self, u: float) -> float:
         self.raw.append(float(u))
-        last = self.raw[-self.window :]
+        last = self.raw if self.aggregate == "running_mean" else self.raw[-self.window :]
         if self.aggregate == "max":
             value = max(last)
         else:
-            value = sum(last) / (len(last) if self.aggregate == "mean" else self.window)
+            value = sum(last) / (self.window if self.aggregate == "padded_mean" else len(last))
         self.trace.append(value)
         return value
 

@@ -40,11 +40,13 @@ MINI = QUICK.replace(  # as the CLI builds it from the quick preset and MINI_ARG
     k_ablation=[2, 5],
     sigma_sensitivity=True,
     label_rule="seed_parity",
+    baseline_variants=["index:log_ratio:running_mean", "embedding:z:padded_mean", "index_pooled:ratio:mean"],
 )
 MINI_ARGS = [
     "--policies", "tiny-random-smolvla", "--tasks", "drawer-open-v3", "--ref-per-task", "2", "--cal-per-task", "2",
     "--eval-per-task", "2", "--shard-size", "4", "--max-episode-steps", "20", "--alpha", "0.34", "--sigma", "auto", "--sigma-grid", "0.05,0.5",
     "--sigma-sweep", "tiny-random-smolvla", "--k-ablation", "2,5", "--sigma-sensitivity", "--label-rule", "seed_parity",
+    "--baseline-variants", "index:log_ratio:running_mean,embedding:z:padded_mean,index_pooled:ratio:mean",
 ]
 KEY = "mw4/tiny-random-smolvla"
 
@@ -736,7 +738,7 @@ def _json(value) -> str:
 RESULT_KEYS = {"policies", "config", "timing", "paper", "command", "figures"}
 POLICY_KEYS = {"policy", "suite", "tasks", "policy_type", "stochastic", "fingerprint", "image_size", "sigma",
                "sigma_selection", "methods", "controls", "not_applicable", "k_ablation", "sets", "pfd_beats",
-               "sigma_sensitivity", "curves", "shifts", "shift_detection"}
+               "sigma_sensitivity", "curves", "shifts", "shift_detection", "deployment_mix", "baseline_relative"}
 
 
 def test_the_default_configuration_keeps_its_results_keys_and_methods(mini):
@@ -816,13 +818,19 @@ def test_score_options_of_a_config_are_checked_and_reach_the_cli():
     from pfd_gym.bench import cli
 
     for changes, message in [
-        ({"aggregate": "median"}, "aggregate must be one of 'padded_mean', 'mean', 'max'; got 'median'"),
+        ({"aggregate": "median"}, "aggregate must be one of 'padded_mean', 'mean', 'max', 'running_mean'; got 'median'"),
         ({"aggregate_ablation": ["mean", "sum"]}, "aggregate must be one of .*; got 'sum'"),
         ({"reduce_ablation": ["l2"]}, "reduce must be one of 'mean', 'normalized', 'position'; got 'l2'"),
         ({"monitor_options": {"pfd": {"reduce": "dims"}}}, r"monitor_options\['pfd'\]\['reduce'\] must be one of"),
+        ({"baseline_variants": ["index:ratio"]}, "a baseline variant is BY:FORM:AGGREGATE"),
+        ({"baseline_variants": ["state:ratio:mean"]}, "baseline must be one of 'index', 'index_pooled', 'embedding'"),
+        ({"baseline_variants": ["index:ratio:sum"]}, "AGGREGATE must be one of"),
     ]:
         with pytest.raises(ValueError, match=message):
             MINI.replace(**changes).validate()
+    config = cli.config_from_args(cli.build_parser().parse_args(["--baseline-variants", "none", "--no-deployment-mix"]))
+    assert config.baseline_variants == [] and config.deployment_mix is False
+    assert QUICK.baseline_variants[0] == "index:log_ratio:running_mean" and len(set(QUICK.baseline_variants)) == 18
     config = cli.config_from_args(cli.build_parser().parse_args(
         ["--aggregate", "max", "--aggregate-ablation", "padded_mean,max", "--reduce-ablation", "none"]))
     assert (config.aggregate, config.aggregate_ablation, config.reduce_ablation) == ("max", ["padded_mean", "max"], [])
@@ -855,3 +863,78 @@ def test_activation_noise_and_target_sets_are_checked_and_reach_the_cli():
     bench = Bench(MINI.replace(noise_sigma=0.3, monitor_options={"activation_noise": {"sigma": 0.05}}), "/nonexistent")
     assert bench.spec(None, "activation_noise")["sigma"] == 0.05  # the monitor option wins
     assert bench.spec(None, "pfd", sigma=0.1, targets="preset") == bench.spec(None, "pfd", sigma=0.1)
+
+
+# ---------------------------------------------------------------- the deployment mix and baseline-relative scores
+def test_the_mix_pools_the_none_set_with_each_shift_and_carries_the_oracle_and_the_controls(mini):
+    from pfd_gym.bench.relative import RelativeScores
+    from pfd_gym.evaluation import calibrate_and_evaluate
+
+    config, root, results = mini
+    mix = results["policies"][KEY]["deployment_mix"]
+    assert list(mix["sets"]) == ["none+pos", "none+env", "none+obj", "none+all"]
+    bench = _bench(config, root)
+    run = bench.runs[0]
+    rel = RelativeScores(bench, run)
+    members = rel.members("none+all")
+    assert [m.seed for m in members] == [m.seed for s in ("none", "pos", "env", "obj") for m in run.sets[s]]
+    d = mix["sets"]["none+all"]
+    assert d["rollouts"] == len(members) and d["failures"] == sum(not m.success for m in members)
+    assert d["shifted_share"] == pytest.approx(1 - len(run.sets["none"]) / len(members))
+    # PFD's row is the paper's path on the pooled rollouts, pairs within a task
+    spec = results["policies"][KEY]["methods"]["pfd"]["spec"]
+    raw = [u for s in ("none", "pos", "env", "obj") for u in bench.raw_scores(run, spec, s)]
+    expect = calibrate_and_evaluate(bench.raw_scores(run, spec, "calibration"), raw, [not m.success for m in members],
+                                    alpha=config.alpha, groups=[m.shard.task for m in members])
+    assert mix["methods"]["pfd"]["metrics"]["none+all"]["matched_auroc"] == pytest.approx(expect["matched_auroc"])
+    # the oracle: 1 on shifted rollouts, 0 on in-distribution ones (its calibration scores are all 0)
+    oracle = mix["controls"]["oracle_shift"]["none+all"]
+    shifted = [s != "none" for s in ("none", "pos", "env", "obj") for _ in run.sets[s]]
+    failed = [not m.success for m in members]
+    pairs = [(f, s) for f in range(len(members)) for s in range(len(members))
+             if failed[f] and not failed[s] and members[f].shard.task == members[s].shard.task]
+    by_hand = np.mean([1.0 if shifted[f] > shifted[s] else 0.5 if shifted[f] == shifted[s] else 0.0 for f, s in pairs])
+    assert oracle["matched_auroc"] == pytest.approx(by_hand)
+    assert set(mix["controls"]) == {"length", "null", "oracle_shift"}
+    assert mix["controls"]["length"]["none+all"]["matched_auroc"] == pytest.approx(0.5, abs=0.26)
+
+
+def test_the_baseline_is_fitted_on_the_reference_set_only(mini):
+    from pfd_gym.bench.relative import RelativeScores
+
+    config, root, results = mini
+    bench = _bench(config, root)
+    run = bench.runs[0]
+    rel = RelativeScores(bench, run)
+    spec = results["policies"][KEY]["methods"]["pfd"]["spec"]
+    names = ["reference", "calibration", "pos", "none+all"]
+    raw = {n: rel.raw(spec, n) for n in names}
+    assert len(raw["reference"]) == len(run.sets["reference"]) and all(len(u) for u in raw["reference"])
+    before = rel.relative(None, "index:ratio:running_mean", ["pos", "none+all"], raw)
+    changed = dict(raw, calibration=[u * 100.0 for u in raw["calibration"]])  # a calibration rollout changes nothing
+    after = rel.relative(None, "index:ratio:running_mean", ["pos", "none+all"], changed)
+    for n in ("pos", "none+all"):
+        for a, b in zip(before[n], after[n]):
+            np.testing.assert_array_equal(a, b)
+    moved = dict(raw, reference=[u * 2.0 for u in raw["reference"]])  # the reference set moves every baseline
+    halved = rel.relative(None, "index:ratio:running_mean", ["pos"], moved)["pos"]
+    for a, b in zip(before["pos"], halved):
+        np.testing.assert_allclose(b, a / 2.0)
+
+
+def test_baseline_relative_results_carry_every_variant_and_the_main_ones_intervals_and_null(mini):
+    config, root, results = mini
+    rel = results["policies"][KEY]["baseline_relative"]
+    assert rel["main"] == config.baseline_variants[0] and list(rel["variants"]) == config.baseline_variants
+    names = ["none", "pos", "env", "obj", "none+pos", "none+env", "none+obj", "none+all"]
+    assert list(rel["sets"]) == names
+    for variant, per_method in rel["variants"].items():
+        assert set(per_method) == set(config.methods)
+        for m, entry in per_method.items():
+            assert set(entry["metrics"]) == set(names)
+            assert ("matched_auroc_ci" in entry["metrics"]["pos"]) == (variant == rel["main"])
+    assert set(rel["null"]) == set(names) and all(len(rel["null"][n]["matched_auroc_range"]) == 2 for n in names)
+    assert set(rel["pvalues"]) == set(names) - {"none"}
+    assert set(rel["pvalues"]["none+all"]) == {"vs_paper_pfd", "vs_paper_rnd", "vs_relative_rnd"}
+    md = (root / "results.md").read_text()
+    assert "### The deployment mix" in md and "### Baseline-relative scores" in md and "*oracle shift*" in md

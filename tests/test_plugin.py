@@ -92,3 +92,31 @@ def test_bad_monitor_options_get_lerobots_usual_error(checkpoint, tmp_path):
     assert proc.returncode != 0 and "sigmaa" in proc.stderr
     proc = lerobot_eval(checkpoint, tmp_path / "b", "--monitor", "bogus", check=False)
     assert proc.returncode == 2 and "unknown monitor bogus" in proc.stderr
+
+
+@pytest.mark.slow
+def test_monitor_baseline_scores_relative_to_the_reference_set_under_the_running_mean(checkpoint, smolvla, tmp_path):
+    from pfd_gym.monitors import ReferenceSet
+
+    from test_baselines import _record
+
+    policy, batch = smolvla  # the same tiny config and seed as `checkpoint`: the same weights
+    reference = _record(policy, batch, rollouts=2, steps=2)
+    ReferenceSet(reference.rollouts).save(tmp_path / "ref" / "reference.pt")
+    proc = lerobot_eval(checkpoint, tmp_path / "none", "--monitor", "pfd", "--monitor.baseline=index", check=False)
+    assert proc.returncode != 0 and "needs a reference set" in proc.stderr
+    proc = lerobot_eval(checkpoint, tmp_path / "bad", "--monitor", "pfd", "--monitor.baseline=state", check=False)
+    assert proc.returncode == 2 and "'index', 'index_pooled', 'embedding'" in proc.stderr
+    out = tmp_path / "eval"
+    lerobot_eval(checkpoint, out, "--monitor", "pfd", "--monitor.sigma=0.5", "--monitor.num_variants=3",
+                 "--monitor.baseline=index:ratio", "--monitor.aggregate=running_mean",
+                 f"--monitor.reference={tmp_path / 'ref'}")
+    section = json.loads((out / "eval_info.json").read_text())["monitor"]["overall"]["pfd"]
+    assert section["settings"]["baseline"]["by"] == "index" and section["settings"]["baseline"]["form"] == "ratio"
+    assert section["settings"]["aggregate"] == "running_mean" and section["settings"]["baseline"]["fitted"]
+    traces = json.loads((out / "monitor_traces.json").read_text())
+    assert traces["aggregate"] == "running_mean"
+    for e in traces["episodes"]:
+        raw = np.asarray(e["monitors"]["pfd"]["raw"])
+        assert len(raw) == 2 and (raw > 0).all()
+        np.testing.assert_allclose(e["monitors"]["pfd"]["score"], np.cumsum(raw) / np.arange(1, len(raw) + 1))

@@ -123,6 +123,8 @@ def test_aggregations_against_hand_computed_values():
     np.testing.assert_allclose(sliding_window(u, 3, "padded_mean"), [4 / 3, 5 / 3, 2, 8 / 3, 7 / 3])
     np.testing.assert_allclose(sliding_window(u, 3, "mean"), [4, 5 / 2, 2, 8 / 3, 7 / 3])
     np.testing.assert_allclose(sliding_window(u, 3, "max"), [4, 4, 4, 6, 6])
+    # the running mean ignores T_w: sums of everything so far are 4, 5, 6, 12, 12
+    np.testing.assert_allclose(sliding_window(u, 3, "running_mean"), [4, 5 / 2, 2, 3, 12 / 5])
     np.testing.assert_allclose(sliding_window(u, 3), sliding_window(u, 3, "padded_mean"))
 
 
@@ -138,7 +140,7 @@ def test_every_aggregation_online_equals_offline_and_torch(aggregate, window):
     assert w.max == pytest.approx(float(np.max(offline)))
     assert len(sliding_window(np.zeros(0), window, aggregate)) == 0
     assert len(sliding_window(torch.zeros(0), window, aggregate)) == 0
-    if window == 1:  # one step: every aggregation is the raw score
+    if window == 1 and aggregate != "running_mean":  # one step: every windowed aggregation is the raw score
         np.testing.assert_allclose(offline, u)
 
 
@@ -149,7 +151,7 @@ def test_max_pooling_peaks_at_the_largest_raw_score_whatever_the_window():
 
 
 def test_bad_aggregate_values_are_refused_with_the_valid_ones():
-    message = r"aggregate must be one of 'padded_mean', 'mean', 'max'; got 'median'"
+    message = r"aggregate must be one of 'padded_mean', 'mean', 'max', 'running_mean'; got 'median'"
     with pytest.raises(ValueError, match=message):
         sliding_window(np.ones(3), 2, "median")
     with pytest.raises(ValueError, match=message):

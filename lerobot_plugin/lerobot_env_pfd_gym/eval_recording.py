@@ -190,7 +190,7 @@ class EvalRecording:
         threshold = np.inf if self.threshold is None else float(self.threshold)
         for name, monitor in self.monitors.items():
             raw = [float(u) for u in score_rollouts(monitor, [recording])[0]]
-            score = [float(x) for x in windowed([raw], self.session.cfg.window)[0]]
+            score = [float(x) for x in windowed([raw], self.session.cfg.window, self.session.cfg.aggregate)[0]]
             self.raw[index][name] = raw
             rows = []
             for t, k in enumerate(episode.inference):

@@ -27,6 +27,11 @@ class MonitorConfig:
     seed: int = 0
     # T_w, inferences in the window.
     window: int = 5
+    # How U_t is made from u_t: padded_mean (the paper's window), mean, max, running_mean (the episode so far).
+    aggregate: str = "padded_mean"
+    # Score relative to the reference set's successes at the same point of the task: index, index_pooled or
+    # embedding, optionally :ratio, :log_ratio (default) or :z (pfd_gym.baseline). Needs --monitor.reference.
+    baseline: str | None = None
     # Conformal level for --monitor.calibrate.
     alpha: float = 0.05
     # A calibration record (JSON) whose threshold this run uses (one monitor).
@@ -121,6 +126,16 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
         sys.stderr.write(
             f"{prog}: error: --monitor.async needs pfd, sampling, ace or activation_noise, got {cfg.type}\n"
         )
+        sys.exit(2)
+    from pfd_gym.baseline import parse_baseline
+    from pfd_gym.scoring import AGGREGATES, check_option
+
+    try:
+        check_option("--monitor.aggregate", cfg.aggregate, AGGREGATES)
+        if cfg.baseline:
+            parse_baseline(cfg.baseline)
+    except ValueError as err:
+        sys.stderr.write(f"{prog}: error: {err}\n")
         sys.exit(2)
     if cfg.calibration and cfg.threshold is not None:
         sys.stderr.write(f"{prog}: error: give --monitor.calibration=<file> or --monitor.threshold=<float>, not both\n")

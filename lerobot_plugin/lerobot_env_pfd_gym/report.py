@@ -31,9 +31,9 @@ TRACES_FILE = "monitor_traces.json"
 PLOT_FILE = "monitor_scores.png"
 
 
-def _section(name, settings, episodes, threshold, window) -> dict:
+def _section(name, settings, episodes, threshold, window, aggregate="padded_mean") -> dict:
     failed = [not e.success for e in episodes]
-    traces = windowed([e.raw[name] for e in episodes], window)
+    traces = windowed([e.raw[name] for e in episodes], window, aggregate)
     if threshold is None:
         from pfd_gym.metrics import auroc
 
@@ -46,6 +46,12 @@ def _section(name, settings, episodes, threshold, window) -> dict:
     return {"name": name, "settings": settings, **metrics}
 
 
+def _trace(raw: list, cfg, threshold) -> dict:
+    score = windowed([raw], cfg.window, cfg.aggregate)[0]
+    return {"raw": raw, "score": [float(x) for x in score], "max_score": float(np.max(score)) if raw else None,
+            "first_alarm": None if threshold is None else first_alarm(score, threshold)}
+
+
 def write(session: MonitorSession, output_dir: str | Path) -> dict:
     output_dir = Path(output_dir)
     cfg = session.cfg
@@ -53,7 +59,7 @@ def write(session: MonitorSession, output_dir: str | Path) -> dict:
     if cfg.calibrate:
         (name,) = cfg.names
         successes = [e for e in session.episodes if e.success]
-        u_max = [float(np.max(t)) for t in windowed([e.raw[name] for e in successes], cfg.window) if len(t)]
+        u_max = [float(np.max(t)) for t in windowed([e.raw[name] for e in successes], cfg.window, cfg.aggregate) if len(t)]
         record = CalibrationRecord.from_scores(u_max, cfg.alpha, session.settings()[name],
                                                policy=_policy_description(session))
         record.save(cfg.calibrate)
@@ -68,7 +74,7 @@ def write(session: MonitorSession, output_dir: str | Path) -> dict:
         by_group[e.task_group].append(e)
 
     def sections(episodes):
-        return {name: _section(name, settings[name], episodes, thresholds[name], cfg.window) for name in cfg.names}
+        return {name: _section(name, settings[name], episodes, thresholds[name], cfg.window, cfg.aggregate) for name in cfg.names}
 
     monitor = {
         "per_task": [{"task_group": g, "task_id": t, "monitors": sections(eps)} for (g, t), eps in by_task.items()],
@@ -81,21 +87,13 @@ def write(session: MonitorSession, output_dir: str | Path) -> dict:
     traces = {
         "format": "pfd-gym monitor traces v1",
         "window": cfg.window,
+        "aggregate": cfg.aggregate,
         "thresholds": thresholds,
         "episodes": [
             {
                 "task_group": e.task_group, "task_id": e.task_id, "episode_ix": e.episode_ix, "seed": e.seed,
                 "success": e.success,
-                "monitors": {
-                    name: {
-                        "raw": e.raw[name],
-                        "score": [float(x) for x in windowed([e.raw[name]], cfg.window)[0]],
-                        "max_score": float(np.max(windowed([e.raw[name]], cfg.window)[0])) if e.raw[name] else None,
-                        "first_alarm": None if thresholds[name] is None
-                        else first_alarm(windowed([e.raw[name]], cfg.window)[0], thresholds[name]),
-                    }
-                    for name in cfg.names
-                },
+                "monitors": {name: _trace(e.raw[name], cfg, thresholds[name]) for name in cfg.names},
                 **({"recording": e.dataset} if e.dataset is not None else {}),
             }
             for e in session.episodes

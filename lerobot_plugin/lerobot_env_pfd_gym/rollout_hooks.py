@@ -105,7 +105,7 @@ class RolloutMonitor:
         self.cfg = mcfg
         self.name = mcfg.names[0]
         self.session = MonitorSession(mcfg)
-        self.window = RunningWindow(mcfg.window)
+        self.window = RunningWindow(mcfg.window, mcfg.aggregate)
         self.tap = None
         self.strategy = None
         self.strategy_type = ""

@@ -99,7 +99,8 @@ class MonitorSession:
 
     def build(self, name: str, policy, preprocessor=None, postprocessor=None):
         return make_monitor(
-            name, policy, preprocessor=preprocessor, postprocessor=postprocessor, **self.options(name)
+            name, policy, preprocessor=preprocessor, postprocessor=postprocessor, baseline=self.cfg.baseline or None,
+            **self.options(name)
         )
 
     def monitors(self, policy, preprocessor=None, postprocessor=None) -> dict[str, Any]:
@@ -143,6 +144,7 @@ class MonitorSession:
             threshold=self.threshold if self.threshold is not None else math.inf,
             terminate_on_alarm=self.cfg.terminate_on_alarm,
             window=self.cfg.window,
+            aggregate=self.cfg.aggregate,
             asynchronous=self.cfg.asynchronous and self.online,
         )
         recording = None
@@ -189,7 +191,7 @@ class MonitorSession:
 
     def calibration_settings(self, monitor) -> dict:
         """What a threshold of ``monitor`` depends on in this run: its settings, the window, the engine."""
-        settings = settings_for(monitor, self.cfg.window)
+        settings = settings_for(monitor, self.cfg.window, self.cfg.aggregate)
         return settings if self.inference is None else {**settings, "inference": dict(self.inference)}
 
     def settings(self) -> dict[str, dict]:

@@ -134,6 +134,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--noise-sigma", type=float,
                    help=f"sigma of the activation_noise method (relative to each token's activation RMS; default "
                         f"{NOISE_SIGMA:g}); not the scale of PFD's sigma")
+    p.add_argument("--baseline-variants", type=_names,
+                   help="baseline-relative scores of every method, BY:FORM:AGGREGATE with BY index, index_pooled or "
+                        "embedding, FORM ratio, log_ratio or z, e.g. index:log_ratio:running_mean (the first is "
+                        "the main one: intervals, null ranges, p-values; default: the grid of docs/benchmark.md; "
+                        "'none' for none)")
+    p.add_argument("--deployment-mix", action=argparse.BooleanOptionalAction, default=None,
+                   help="the table that pools the none set with the shifted sets (default on)")
     p.add_argument("--monitor-seed", type=int)
     p.add_argument("--label-rule", choices=("env", "seed_parity"),
                    help="seed_parity: fake labels for untrained policies (protocol tests only)")
@@ -161,6 +168,7 @@ _FIELDS = {
     "label_rule": "label_rule", "fixed_length": "fixed_length",
     "aggregate": "aggregate", "aggregate_ablation": "aggregate_ablation", "reduce_ablation": "reduce_ablation",
     "target_ablation": "target_ablation", "noise_sigma": "noise_sigma",
+    "baseline_variants": "baseline_variants", "deployment_mix": "deployment_mix",
 }
 
 

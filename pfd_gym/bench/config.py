@@ -120,6 +120,11 @@ class BenchConfig:
     id_seed_base: int = BENCH_ID_SEED_BASE
     eval_seed_base: int = BENCH_EVAL_SEED_BASE
     label_rule: str = "env"
+    # the deployment mix (docs/method.md item 11): none pooled with each shifted set and with all of them
+    deployment_mix: bool = True
+    # baseline-relative scores (docs/method.md item 12, pfd_gym.bench.relative): BY:FORM:AGGREGATE variants, the
+    # first the main one (intervals, null ranges, p-values); [] for none
+    baseline_variants: list[str] = field(default_factory=list)
     num_curves: int = 3  # failure score curves in the figure
     null_draws: int = 200  # draws of the i.i.d. `null` control, averaged
     n_boot: int = 1000  # bootstrap resamples of every interval and paired p-value
@@ -158,6 +163,11 @@ class BenchConfig:
             check_option("reduce", value, REDUCTIONS)
         for value in self.target_ablation:
             check_option("target_ablation", value, target_set_names())
+        if self.baseline_variants:
+            from .relative import parse_variant
+
+            for value in self.baseline_variants:
+                parse_variant(value)
         if self.noise_sigma is not None and self.noise_sigma < 0:
             raise ValueError(f"noise_sigma must be >= 0, got {self.noise_sigma}")
         for method in VARIANCE_METHODS:
@@ -211,6 +221,12 @@ def eval_seed(config: BenchConfig, task_index: int, episode: int) -> int:
     return config.eval_seed_base + SEEDS_PER_TASK * task_index + episode
 
 
+#: the baseline-relative variants of the named configurations (`pfd_gym.bench.relative`): the main one
+#: (fixed from the quick run's lead before any paper-scale scoring) first, then every by x form x aggregate
+BASELINE_VARIANTS = ["index:log_ratio:running_mean"] + [
+    f"{by}:{form}:{agg}" for by in ("index", "index_pooled", "embedding") for form in ("ratio", "log_ratio", "z")
+    for agg in ("padded_mean", "running_mean") if f"{by}:{form}:{agg}" != "index:log_ratio:running_mean"]
+
 #: Shift strengths of the benchmark: the env's defaults (pos 1.0, env 1.0,
 #: obj 2.0), at which both reference policies succeed in 19-83% of the
 #: episodes of every shift (docs/policies.md).
@@ -232,6 +248,7 @@ QUICK = BenchConfig(
     sigma="rule",
     sigma_sweep_policies=[],
     k_ablation=[],
+    baseline_variants=list(BASELINE_VARIANTS),
 )
 
 #: docs/benchmark.md, at the paper's set sizes: both reference policies; per task
@@ -254,6 +271,7 @@ FULL = BenchConfig(
     sigma="rule",
     sigma_sweep_policies=[],
     k_ablation=[],
+    baseline_variants=list(BASELINE_VARIANTS),
 )
 
 PRESETS = {"quick": QUICK, "full": FULL}

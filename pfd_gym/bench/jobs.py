@@ -5,7 +5,9 @@
 - ``fit``: fit one monitor (ACE, PCA-KMeans, RND) on the reference set and
   keep its learned state;
 - ``score``: score the recorded inferences of one recording shard with one
-  monitor (`score_rollouts`), giving raw u_t traces.
+  monitor (`score_rollouts`), giving raw u_t traces;
+- ``embed``: the policy's embedding e_t of every recorded inference of one
+  shard (what PCA-KMeans and RND read), for the baselines matched in it.
 
 Jobs run in the main process or in worker processes; they depend only on
 their parameters (torch runs with a fixed number of threads), so where they
@@ -55,7 +57,7 @@ def run_job(job: dict) -> dict:
     init_worker()
     with _Threads(job["params"].get("threads", 1)), warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        info = {"record": record, "fit": fit, "score": score}[job["kind"]](job["params"], Path(job["out"]))
+        info = {"record": record, "fit": fit, "score": score, "embed": embed}[job["kind"]](job["params"], Path(job["out"]))
     return {"kind": job["kind"], "out": job["out"], "seconds": time.perf_counter() - start, **(info or {})}
 
 
@@ -258,4 +260,20 @@ def score(params: dict, out: Path) -> dict:
     raw = score_rollouts(monitor, rollouts, max_batch=params.get("score_batch", 32))
     params = {k: v for k, v in params.items() if k != "root"}
     write_json(out, {"params": params, "scores": {str(r.seed): [float(x) for x in u] for r, u in zip(rollouts, raw)}})
+    return {"rollouts": len(rollouts)}
+
+
+def embed(params: dict, out: Path) -> dict:
+    """e_t (T, D) of every rollout of a shard, float32, by seed (`pfd_gym.monitors.EmbeddingMonitor.embed`)."""
+    from ..monitors import EmbeddingMonitor
+
+    loaded = load_policy(params["policy"])
+    monitor = EmbeddingMonitor(loaded.policy)
+    rollouts = load_shard(_resolve(params, params["shard"]), params["seeds"])
+    out_rows = {}
+    for rollout in rollouts:
+        monitor.reset(seed=rollout.seed, num_entries=1)
+        rows = [monitor.embed(batch, noise)[1].cpu().numpy() for batch, noise in rollout.batches(params.get("score_batch", 32))]
+        out_rows[int(rollout.seed)] = (np.concatenate(rows) if rows else np.zeros((0, 0))).astype(np.float32)
+    write_pickle(out, out_rows)
     return {"rollouts": len(rollouts)}

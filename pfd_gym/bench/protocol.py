@@ -33,6 +33,7 @@ import numpy as np
 from .config import BenchConfig
 from .executor import Executor, Job
 from .policies import load_policy, policy_fingerprint
+from .relative import baseline_relative, deployment_mix
 from .sets import PolicyRun, describe_sets, eval_shards, grow_pool, load_summaries, make_sets, start_pool
 from .store import digest, read_json, safe
 
@@ -165,14 +166,19 @@ class Bench:
         return MONITORS[spec["method"]].needs_reference({k: v for k, v in spec.items() if k != "method"})
 
     def score_jobs(self, run: PolicyRun, spec: dict, set_names: list[str]) -> list[Job]:
-        """One job per recording shard of the named sets: every rollout of it outside the reference set."""
+        """One job per recording shard of the named sets: every rollout of it outside the reference set.
+
+        ``["reference"]`` names the reference set's own rollouts, in jobs of
+        their own (the baselines of `pfd_gym.bench.relative` are fitted on them),
+        so that the other jobs stay what they were.
+        """
         fit = self.fit_job(run, spec).rel if self.needs_fit(spec) else None
         reference = {m.seed for m in run.sets["reference"]}
         shards = {m.shard.rel: m.shard for name in set_names for m in run.sets[name]}
         key = f"{spec['method']}_{digest({'spec': spec, 'fit': fit})}"
         jobs = []
         for rel, shard in sorted(shards.items()):
-            seeds = [s for s in shard.seeds if s not in reference]
+            seeds = [s for s in shard.seeds if (s in reference) == (set_names == ["reference"])]
             if not seeds:
                 continue
             params = {"policy": run.name, "policy_id": run.fingerprint, "spec": spec, "fit": fit, "shard": rel,
@@ -190,7 +196,7 @@ class Bench:
 
     def raw_scores(self, run: PolicyRun, spec: dict, set_name: str) -> list[np.ndarray]:
         """The raw u_t trace of every member of a set, in the set's order."""
-        names = [set_name] if set_name != "calibration" else ["calibration"]
+        names = [set_name]
         lookup: dict[tuple[str, int], list[float]] = {}
         for job in self.score_jobs(run, spec, names):
             path = self.root / job.rel
@@ -459,6 +465,10 @@ class Bench:
                 result["methods"][name]["false_alarm"] = self.false_alarm(run, spec)
             if shifted != ["none"]:
                 result["shift_detection"] = self.shift_detection(run, main, shifted)
+        if cfg.deployment_mix and "pfd" in main:
+            result["deployment_mix"] = deployment_mix(self, run, main)
+        if cfg.baseline_variants:
+            result["baseline_relative"] = baseline_relative(self, run, main, cfg.baseline_variants)
         if cfg.sigma_sensitivity and "pfd" in main:
             result["sigma_sensitivity"] = self.sigma_sensitivity(run, main, shifted)
         if cfg.aggregate_ablation and "pfd" in main:

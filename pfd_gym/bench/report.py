@@ -17,6 +17,7 @@ import numpy as np
 
 from ..metrics import detection_time_is_reportable, format_detection_time
 from .config import METHOD_LABELS, SHIFTED
+from .mix_tables import sections as mix_sections
 
 #: The paper's own numbers (PFD on LIBERO-PRO with pi0.5, K = 5; docs/method.md, last section). Theirs, not ours.
 PAPER = {
@@ -596,6 +597,7 @@ def markdown(results: dict, command: str | None = None) -> str:
                     "interval in brackets; in parentheses the 2.5-97.5% range of an i.i.d. score through the "
                     "same path. A method can see a shift (first column) without telling which shifted rollouts "
                     "will fail (second).", "", t, ""]
+        out += mix_sections(run, methods)
         t = after_success_table(run)
         if t:
             out += ["### After success (fixed-length episodes run on to the time limit)", "", t, ""]

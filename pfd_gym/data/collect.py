@@ -87,6 +87,9 @@ class MonitorOptions:
     rank: int = 64
     seed: int = 0
     window: int = 5
+    aggregate: str = "padded_mean"  # how U_t is made from u_t (pfd_gym.scoring.AGGREGATES)
+    baseline: str | None = None  # pfd_gym.baseline.parse_baseline's BY[:FORM]; needs ``reference``
+    reference: str | None = None  # a directory holding a reference set (reference.pt) for ``baseline``
 
     def build(self, loaded):
         from pfd_gym.monitors import MONITORS, make_monitor
@@ -101,9 +104,16 @@ class MonitorOptions:
         kwargs: dict[str, Any] = {"num_variants": self.num_variants, "seed": self.seed}
         if self.name == "pfd":
             kwargs.update(sigma=self.sigma, rank=self.rank)
-        return make_monitor(
-            self.name, loaded.policy, preprocessor=loaded.preprocessor, postprocessor=loaded.postprocessor, **kwargs
-        )
+        if self.baseline and not self.reference:
+            raise ValueError(f"baseline={self.baseline!r} is fitted on a reference set: give reference=<dir holding "
+                             "reference.pt> (lerobot-eval --monitor.record_reference=<dir> writes one)")
+        monitor = make_monitor(self.name, loaded.policy, preprocessor=loaded.preprocessor,
+                               postprocessor=loaded.postprocessor, baseline=self.baseline or None, **kwargs)
+        if self.baseline:
+            from pfd_gym.monitors import ReferenceSet
+
+            monitor.fit(ReferenceSet.load(Path(self.reference).expanduser() / "reference.pt"))
+        return monitor
 
     def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
@@ -321,7 +331,7 @@ def collect(
 
     mon = options.build(loaded)
     # A record made for another policy or other monitor settings is refused here, before anything is written.
-    threshold = math.inf if threshold is None else resolve_threshold(threshold, mon, options.window)
+    threshold = math.inf if threshold is None else resolve_threshold(threshold, mon, options.window, options.aggregate)
 
     root = Path(root).expanduser()
     if root.exists():
@@ -354,7 +364,7 @@ def collect(
             )
             wrapper = PFDMonitorWrapper(
                 env, loaded.policy, mon, threshold=threshold, terminate_on_alarm=terminate_on_alarm,
-                window=options.window,
+                window=options.window, aggregate=options.aggregate,
             )
             takeover = None
             if handover:
@@ -377,7 +387,7 @@ def collect(
         "policy_type": loaded.type,
         "n_action_steps": int(loaded.policy.config.n_action_steps),
         "monitor": options.to_dict(),
-        "monitor_settings": settings_for(mon, options.window),
+        "monitor_settings": settings_for(mon, options.window, options.aggregate),
         "threshold": None if math.isinf(threshold) else float(threshold),
         "terminate_on_alarm": bool(terminate_on_alarm),
         "handover": bool(handover),
@@ -427,6 +437,11 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rank", type=int, default=64)
     parser.add_argument("--monitor-seed", type=int, default=0)
     parser.add_argument("--window", type=int, default=5)
+    parser.add_argument("--aggregate", default="padded_mean", help="how U_t is made from u_t: padded_mean, mean, max, "
+                        "running_mean")
+    parser.add_argument("--baseline", default=None, help="score relative to the reference set's successes at the same "
+                        "point: index, index_pooled or embedding[:ratio|log_ratio|z] (needs --reference)")
+    parser.add_argument("--reference", default=None, help="directory holding a reference set (reference.pt)")
     parser.add_argument("--image-size", type=int, default=None, help="default: the checkpoint's training size")
     parser.add_argument("--camera", default=None, help="default: the checkpoint's training camera")
     parser.add_argument("--max-episode-steps", type=int, default=200)
@@ -449,7 +464,8 @@ def main(argv: list[str] | None = None) -> None:
         terminate_on_alarm=args.terminate_on_alarm,
         handover=args.handover,
         monitor=MonitorOptions(
-            args.monitor, args.sigma, args.num_variants, args.rank, args.monitor_seed, args.window
+            args.monitor, args.sigma, args.num_variants, args.rank, args.monitor_seed, args.window, args.aggregate,
+            args.baseline, args.reference,
         ),
         image_size=args.image_size,
         camera=args.camera,

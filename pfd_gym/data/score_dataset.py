@@ -176,7 +176,8 @@ def episode_success(dataset, from_all_successful: bool = False) -> list[bool | N
 
 @torch.no_grad()
 def replay_episode(dataset, loaded, monitor, episode_index: int, *, seed: int, window: int,
-                   intervention: np.ndarray | None = None, sources: dict[str, str] | None = None):
+                   intervention: np.ndarray | None = None, sources: dict[str, str] | None = None,
+                   aggregate: str = "padded_mean"):
     """Score one episode: (EpisodeScores, its per-frame columns ``raw``, ``score``, ``inference``).
 
     One inference on the first frame and every ``n_action_steps`` policy
@@ -191,7 +192,7 @@ def replay_episode(dataset, loaded, monitor, episode_index: int, *, seed: int, w
     sources = sources or {k: k for k in loaded.policy.config.input_features}
     monitor.reset(seed=int(seed), num_entries=1)
     loaded.policy.eval()
-    win = RunningWindow(window)
+    win = RunningWindow(window, aggregate)
     frames, task = [], None
     raw = np.zeros(length, np.float32)
     score = np.zeros(length, np.float32)
@@ -284,12 +285,12 @@ def plot(episodes: list[EpisodeScores], threshold: float, path: Path) -> Path:
     return path
 
 
-def _threshold(threshold, monitor, window: int) -> float:
+def _threshold(threshold, monitor, window: int, aggregate: str = "padded_mean") -> float:
     from pfd_gym.wrapper.tap import resolve_threshold
 
     if threshold is None:
         return math.inf
-    return resolve_threshold(threshold, monitor, window)
+    return resolve_threshold(threshold, monitor, window, aggregate)
 
 
 def _check_calibratable(successes: list[bool | None], alpha: float) -> None:
@@ -349,8 +350,8 @@ def score_dataset(
     if monitor is None:
         monitor = MonitorOptions(**collected["monitor"]) if collected.get("monitor") else MonitorOptions()
     mon = monitor.build(loaded)
-    window = monitor.window
-    thr = _threshold(threshold, mon, window)  # refuses a record made for another policy before any work
+    window, aggregate = monitor.window, monitor.aggregate
+    thr = _threshold(threshold, mon, window, aggregate)  # refuses a record made for another policy before any work
     if all_successful is None:
         all_successful = bool(_read_info(root, RECORD_INFO))  # pfd-record keeps successful episodes only
     successes = episode_success(dataset, all_successful)
@@ -373,7 +374,7 @@ def score_dataset(
         start, stop = int(meta["dataset_from_index"]), int(meta["dataset_to_index"])
         seed = int(seeds_col[start]) if seeds_col is not None else e
         scored, cols = replay_episode(dataset, loaded, mon, e, seed=seed, window=window, intervention=intervention,
-                                     sources=sources)
+                                     sources=sources, aggregate=aggregate)
         scored.success = successes[e]
         scored.end_reason = None if reasons_col is None else str(reasons_col[start])
         for key, value in cols.items():
@@ -383,7 +384,7 @@ def score_dataset(
     record = None
     if calibrate is not None:
         u_max = [e.max_score for e in episodes if e.success and e.score_trace]
-        record = CalibrationRecord.from_scores(u_max, alpha, settings_for(mon, window), policy=describe_policy(loaded.policy))
+        record = CalibrationRecord.from_scores(u_max, alpha, settings_for(mon, window, aggregate), policy=describe_policy(loaded.policy))
         record.save(calibrate)
         if threshold is None:
             thr = float(record.threshold)
@@ -402,7 +403,7 @@ def score_dataset(
         "dataset": str(root),
         "policy": loaded.name,
         "monitor": monitor.to_dict(),
-        "monitor_settings": settings_for(mon, window),
+        "monitor_settings": settings_for(mon, window, aggregate),
         "threshold": None if math.isinf(thr) else thr,
         "calibration": None if record is None else {"path": str(calibrate), "threshold": record.threshold,
                                                    "num_rollouts": record.num_rollouts, "alpha": alpha},
@@ -494,6 +495,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rank", type=int, default=None)
     parser.add_argument("--monitor-seed", type=int, default=None)
     parser.add_argument("--window", type=int, default=None)
+    parser.add_argument("--aggregate", default=None, help="padded_mean (default), mean, max or running_mean")
+    parser.add_argument("--baseline", default=None, help="score relative to the reference set's successes at the same "
+                        "point: index, index_pooled or embedding[:ratio|log_ratio|z] (needs --reference)")
+    parser.add_argument("--reference", default=None, help="directory holding a reference set (reference.pt)")
     parser.add_argument("--rename_map", type=json.loads, default=None,
                         help="JSON dict, dataset key -> policy input (lerobot's option), e.g. for a lerobot-eval "
                              f"recording of metaworld_shift: '{json.dumps(METAWORLD_SHIFT_RENAME_MAP)}'")
@@ -505,7 +510,9 @@ def main(argv: list[str] | None = None) -> None:
     collected = _read_info(root, COLLECT_INFO).get("monitor") or {}
     options = MonitorOptions(**collected)
     for field_name, value in (("name", args.monitor), ("sigma", args.sigma), ("num_variants", args.num_variants),
-                              ("rank", args.rank), ("seed", args.monitor_seed), ("window", args.window)):
+                              ("rank", args.rank), ("seed", args.monitor_seed), ("window", args.window),
+                              ("aggregate", args.aggregate), ("baseline", args.baseline),
+                              ("reference", args.reference)):
         if value is not None:
             setattr(options, field_name, value)
     output_dir = Path(args.output_dir) if args.output_dir else root.with_name(root.name + "_scored")

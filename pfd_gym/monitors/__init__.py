@@ -16,6 +16,7 @@ from .reference import (
     save_rollouts,
     score_rollouts,
 )
+from .relative import BaselineRelative
 from .sampling import Sampling
 
 __all__ = [
@@ -26,6 +27,7 @@ __all__ = [
     "AbsolutePositions",
     "ActivationNoise",
     "AsyncMonitor",
+    "BaselineRelative",
     "DeltaPositions",
     "EmbeddingMonitor",
     "Monitor",

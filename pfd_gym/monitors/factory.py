@@ -80,6 +80,7 @@ def make_monitor(
     preprocessor=None,
     postprocessor=None,
     num_variants: int | None = None,
+    baseline=None,
     **params: Any,
 ) -> Monitor:
     """Monitor ``name`` (``pfd``, ``sampling``, ``ace``, ``pca_kmeans``, ``rnd``, ``activation_noise``) for ``policy``.
@@ -90,7 +91,11 @@ def make_monitor(
     action and state statistics from the policy's ``preprocessor`` and
     ``postprocessor`` when given, so that its settings say what it bins in;
     with ``integrate=True`` (hand positions, whose binning the normalisation
-    changes) it is refused without them.
+    changes) it is refused without them.  ``baseline`` (``"index"``,
+    ``"index_pooled"``, ``"embedding"``, optionally ``":FORM"``, or
+    `pfd_gym.baseline.InferenceBaseline` keywords) wraps the monitor in a
+    `pfd_gym.monitors.BaselineRelative`, which must then be fitted on a
+    reference set.
 
     Example (``policy`` as for :class:`~pfd_gym.PFD`):
         >>> make_monitor("sampling", policy, num_variants=3)
@@ -116,4 +121,10 @@ def make_monitor(
                 "the action and state normalisation): make_monitor('ace', policy, preprocessor=..., "
                 "postprocessor=..., scale=..., integrate=True), or pass action_stats= and state_stats="
             )
-    return MONITORS[name](policy, **params)
+    monitor = MONITORS[name](policy, **params)
+    if baseline is not None:
+        from ..baseline import parse_baseline
+        from .relative import BaselineRelative
+
+        monitor = BaselineRelative(monitor, **parse_baseline(baseline))
+    return monitor

@@ -50,6 +50,8 @@ class PFDMonitorWrapper(gym.Wrapper):
         threshold: a float, a :class:`~pfd_gym.CalibrationRecord` or a path to one.
         terminate_on_alarm: end the episode (``terminated=True``) on the first alarm.
         window: T_w, the number of inferences U_t averages over.
+        aggregate: how U_t is made from the u_t (`pfd_gym.scoring.AGGREGATES`; the paper's
+            zero-padded window mean by default, ``"running_mean"`` for baseline-relative scores).
         asynchronous: score off the critical path (`pfd_gym.monitors.AsyncMonitor`):
             ``select_action`` returns as soon as the executed chunk is computed
             and the other variants run in a worker thread while the chunk
@@ -84,6 +86,7 @@ class PFDMonitorWrapper(gym.Wrapper):
         terminate_on_alarm: bool = False,
         window: int = 5,
         asynchronous: bool = False,
+        aggregate: str = "padded_mean",
     ):
         if is_vector_env(env):
             raise TypeError(
@@ -94,8 +97,8 @@ class PFDMonitorWrapper(gym.Wrapper):
         self.policy = policy
         self.monitor, runner = build_runner(policy, monitor, asynchronous)
         self.prefix = f"{self.monitor.name}_"
-        self.window = RunningWindow(window)
-        self.threshold = resolve_threshold(threshold, self.monitor, window)
+        self.window = RunningWindow(window, aggregate)
+        self.threshold = resolve_threshold(threshold, self.monitor, window, aggregate)
         self.terminate_on_alarm = bool(terminate_on_alarm)
         # env steps of the episode so far, in a cell the tap reads: a reference to self would keep
         # the wrapper alive through the policy (which holds the tap) and defeat the finalizer

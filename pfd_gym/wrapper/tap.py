@@ -154,7 +154,7 @@ def build_monitor(policy: nn.Module, monitor: Monitor | str | None) -> Monitor:
     return monitor
 
 
-def resolve_threshold(threshold, monitor: Monitor, window: int) -> float:
+def resolve_threshold(threshold, monitor: Monitor, window: int, aggregate: str = "padded_mean") -> float:
     """A float, a CalibrationRecord or a path to one -> the threshold (inf when None, with a warning)."""
     if threshold is None:
         warnings.warn(
@@ -167,7 +167,7 @@ def resolve_threshold(threshold, monitor: Monitor, window: int) -> float:
     if isinstance(threshold, str | Path):
         threshold = CalibrationRecord.load(threshold)
     if isinstance(threshold, CalibrationRecord):
-        threshold.check(settings_for(monitor, window))
+        threshold.check(settings_for(monitor, window, aggregate))
         return float(threshold.threshold)
     value = float(threshold)
     if math.isnan(value):

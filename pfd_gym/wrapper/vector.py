@@ -88,6 +88,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         terminate_on_alarm: bool = False,
         window: int = 5,
         asynchronous: bool = False,
+        aggregate: str = "padded_mean",
     ):
         if isinstance(env, gym.vector.VectorEnv):
             super().__init__(env)
@@ -103,7 +104,8 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         self.monitor, runner = build_runner(policy, monitor, asynchronous)
         self.prefix = f"{self.monitor.name}_"
         self.window_length = window
-        self.threshold = resolve_threshold(threshold, self.monitor, window)
+        self.aggregate = aggregate
+        self.threshold = resolve_threshold(threshold, self.monitor, window, aggregate)
         self.autoreset_mode = self.env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         if isinstance(self.autoreset_mode, str):
             self.autoreset_mode = AutoresetMode(self.autoreset_mode)
@@ -114,7 +116,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
                 "(e.g. gym.make_vec(..., vector_kwargs={'autoreset_mode': gym.vector.AutoresetMode.SAME_STEP}))"
             )
         n = self.num_envs
-        self.windows = [RunningWindow(window) for _ in range(n)]
+        self.windows = [RunningWindow(window, aggregate) for _ in range(n)]
         self._first_alarm: list[int | None] = [None] * n
         self._prev_done = np.zeros(n, dtype=bool)
         self._delays = np.zeros(n, dtype=int)

@@ -1,0 +1,71 @@
+#!/usr/bin/env bash
+# The deep-ensemble reference: more smolvla_mw4 policies trained exactly as the shipped one
+# (same mw4 demonstrations, 9,000 steps at batch 32, lr 3e-4, its training.json's command)
+# but with other seeds. One command that records the mw4 demonstrations if they are
+# missing, then trains (or resumes from its last checkpoint) each member in turn and exports
+# it once its target step is reached. Safe to run again and again, e.g. once per working
+# session in the background:
+#
+#   setsid nohup bash experiments/ensemble/train_members.sh > /dev/null 2>&1 < /dev/null &
+#
+# Runs at the lowest priority (nice 19 and its session's autogroup), 2 torch threads.
+# Logs: $HOME_DIR/train.log and $HOME_DIR/record.log. Exports: $HOME_DIR/export/seed_<S>.
+# Settings (environment variables): SEEDS (default "1001 1002 1003 1004"), DATA, HOME_DIR,
+# STEPS, SAVE_FREQ, PY.
+set -euo pipefail
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
+
+PY=${PY:-.venv/bin/python}
+DATA=${DATA:-$HOME/.cache/pfd_gym/datasets/mw4}
+HOME_DIR=${HOME_DIR:-$HOME/.cache/pfd_gym/train/ensemble_mw4}
+SEEDS=${SEEDS:-1001 1002 1003 1004}
+STEPS=${STEPS:-9000}
+SAVE_FREQ=${SAVE_FREQ:-500}   # a checkpoint every few minutes
+
+export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE TOKENIZERS_PARALLELISM=false
+# with autogroup scheduling, nice acts only within a session: lower the session's own group too
+[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
+mkdir -p "$HOME_DIR"
+exec 9> "$HOME_DIR/lock"
+if ! flock -n 9; then
+    echo "train_members.sh: another instance holds $HOME_DIR/lock" >&2
+    exit 1
+fi
+log() { echo "[$(date -Is)] $*" >> "$HOME_DIR/train.log"; }
+
+# 1. the shipped member's demonstrations (pfd-record writes meta/pfd_gym_record.json when done)
+if [ ! -f "$DATA/meta/pfd_gym_record.json" ]; then
+    log "recording $DATA (mw4, 200 episodes per task)"
+    nice -n 19 "$PY" -m pfd_gym.data.record --suite mw4 --episodes-per-task 200 \
+        --root "$DATA" --overwrite >> "$HOME_DIR/record.log" 2>&1
+fi
+
+# 2. each member: resume when its run has a checkpoint, else start afresh; export when done
+for seed in $SEEDS; do
+    run=$HOME_DIR/run/seed_$seed
+    export_dir=$HOME_DIR/export/seed_$seed
+    [ -f "$export_dir/training.json" ] && continue
+    step=0
+    if [ -f "$run/checkpoints/last/training_state/training_step.json" ]; then
+        step=$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' \
+            "$run/checkpoints/last/training_state/training_step.json")
+    fi
+    if [ "$step" -ge "$STEPS" ]; then
+        args=(smolvla --output-dir "$run" --export-only)
+    elif [ "$step" -gt 0 ]; then
+        args=(smolvla --output-dir "$run" --resume --steps "$STEPS" --save-freq "$SAVE_FREQ")
+    else
+        [ -d "$run" ] && rm -rf -- "$run"
+        mkdir -p "$(dirname "$run")"
+        args=(smolvla --dataset "$DATA" --output-dir "$run" --steps "$STEPS" --lr 3e-4 --batch-size 32
+              --num-workers 1 --save-freq "$SAVE_FREQ" --log-freq 200 --seed "$seed")
+    fi
+    [ "$step" -ge "$STEPS" ] || args+=(--threads 2)
+    args+=(--export "$export_dir")
+    log "seed $seed from step $step: pfd-train ${args[*]}"
+    rc=0
+    nice -n 19 "$PY" -m pfd_gym.policies.train "${args[@]}" >> "$HOME_DIR/train.log" 2>&1 || rc=$?
+    log "seed $seed: pfd-train exited with status $rc"
+    [ "$rc" -eq 0 ] || exit $rc
+done
+log "every member of '$SEEDS' is exported under $HOME_DIR/export"

@@ -1,0 +1,159 @@
+"""Markdown tables of the deployment mix and the baseline-relative scores (`pfd_gym.bench.relative`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .config import METHOD_LABELS
+from .relative import ORACLE
+
+
+def _fmt(value, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and np.isnan(value)):
+        return "-"
+    return f"{value:.{digits}f}"
+
+
+def _ci(row: dict) -> str:
+    lo, hi = row.get("matched_auroc_ci", [None, None])
+    return f"{_fmt(row.get('matched_auroc'))} [{_fmt(lo)}, {_fmt(hi)}]"
+
+
+def _null(row: dict) -> str:
+    lo, hi = row.get("matched_auroc_range", [None, None])
+    return f"{_fmt(row.get('matched_auroc'))} ({_fmt(lo)}-{_fmt(hi)})"
+
+
+def _header(names: list[str], sets: dict) -> list[str]:
+    out = []
+    for n in names:
+        d = sets.get(n, {})
+        share = d.get("shifted_share")
+        extra = f", {100 * share:.0f}% shifted" if share not in (None, 0.0, 1.0) else ""
+        out.append(f"{n} ({d.get('rollouts', '?')} rollouts, {d.get('failures', '?')} failures{extra})")
+    return out
+
+
+def _lines(header: list[str]) -> list[str]:
+    return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+
+
+def mix_table(run: dict, methods: list[str]) -> str | None:
+    """The paper's scores on the mixes: matched AUROC [95%] and matched Bal.Acc., with the three controls."""
+    mix = run.get("deployment_mix")
+    if not mix:
+        return None
+    names = list(mix["sets"])
+    lines = _lines(["method"] + [f"{h} matched AUROC [95%] / Bal.Acc." for h in _header(names, mix["sets"])])
+    for m in [m for m in methods if m in mix["methods"]]:
+        rows = mix["methods"][m]["metrics"]
+        lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(
+            f"{_ci(rows[n])} / {_fmt(rows[n].get('matched_balanced_accuracy'))}" for n in names) + " |")
+    controls = mix["controls"]
+    lines.append("| *length* (control) | " + " | ".join(
+        f"{_fmt(controls['length'][n].get('matched_auroc'))} / "
+        f"{_fmt(controls['length'][n].get('matched_balanced_accuracy'))}" for n in names) + " |")
+    lines.append("| *null* (control), mean (95% range) | " + " | ".join(
+        f"{_null(controls['null'][n])} / {_fmt(controls['null'][n].get('matched_balanced_accuracy'))}"
+        for n in names) + " |")
+    lines.append("| *oracle shift* (control: 1 on shifted rollouts) | " + " | ".join(
+        f"{_ci(controls[ORACLE][n])} / {_fmt(controls[ORACLE][n].get('matched_balanced_accuracy'))}"
+        for n in names) + " |")
+    return "\n".join(lines)
+
+
+def relative_table(run: dict, methods: list[str]) -> str | None:
+    """Each method's paper score beside its main baseline-relative score, per shift and mix, with the null range."""
+    rel = run.get("baseline_relative")
+    if not rel:
+        return None
+    main = rel["main"]
+    names = list(rel["sets"])
+    mix = run.get("deployment_mix") or {"methods": {}}
+    lines = _lines(["method", "score"] + _header(names, rel["sets"]))
+    for m in [m for m in methods if m in rel["variants"][main]]:
+        label = METHOD_LABELS.get(m, m)
+        paper = {**run["methods"][m]["metrics"], **mix["methods"].get(m, {}).get("metrics", {})}
+        lines.append(f"| {label} | the paper's U_t | " + " | ".join(_ci(paper[n]) if n in paper else "-"
+                                                                   for n in names) + " |")
+        rows = rel["variants"][main][m]["metrics"]
+        lines.append(f"| {label} | `{main}` | " + " | ".join(_ci(rows[n]) for n in names) + " |")
+    lines.append(f"| *null* (control) | `{main}`, mean (95% range) | " + " | ".join(
+        _null(rel["null"][n]) for n in names) + " |")
+    return "\n".join(lines)
+
+
+def relative_pvalues(run: dict) -> str | None:
+    rel = run.get("baseline_relative") or {}
+    pv = rel.get("pvalues")
+    if not pv:
+        return None
+    names = list(pv)
+    keys = [("vs_paper_pfd", "> PFD, the paper's U_t"), ("vs_paper_rnd", "> RND, the paper's U_t"),
+            ("vs_relative_rnd", f"> RND, `{rel['main']}`")]
+    lines = _lines(["PFD `" + rel["main"] + "`"] + names)
+    for key, label in keys:
+        if any(key in pv[n] for n in names):
+            lines.append(f"| p({label}) | " + " | ".join(_fmt(pv[n].get(key)) for n in names) + " |")
+    return "\n".join(lines)
+
+
+def relative_false_alarms(run: dict, methods: list[str]) -> str | None:
+    rel = run.get("baseline_relative") or {}
+    entries = rel.get("variants", {}).get(rel.get("main"), {})
+    rows = [(m, entries[m].get("false_alarm")) for m in methods if m in entries and entries[m].get("false_alarm")]
+    if not rows:
+        return None
+    lines = _lines(["method", "flagged / held-out successes", "rate", "95% interval", "alpha"])
+    for m, fa in rows:
+        lines.append(f"| {METHOD_LABELS.get(m, m)} | {fa['flagged']} / {fa['num_rollouts']} | {fa['rate']:.3f} "
+                     f"| {fa['low']:.3f}-{fa['high']:.3f} | {fa['alpha']:g} |")
+    return "\n".join(lines)
+
+
+def variant_table(run: dict, methods: list[str]) -> str | None:
+    """Every variant: per method the matched AUROC averaged over the shifted sets, and on ``none+all``."""
+    rel = run.get("baseline_relative")
+    if not rel:
+        return None
+    shifted = [n for n in rel["sets"] if n != "none" and "+" not in n]
+    mix = "none+all" if "none+all" in rel["sets"] else next((n for n in rel["sets"] if "+" in n), None)
+    present = [m for m in methods if m in rel["variants"][rel["main"]]]
+    header = ["variant"] + [f"{METHOD_LABELS.get(m, m)} {k}" for m in present
+                            for k in ("within shift (avg)", mix or "mix")]
+    lines = _lines(header)
+    for variant, per_method in rel["variants"].items():
+        cells = []
+        for m in present:
+            rows = per_method[m]["metrics"]
+            vals = [rows[s]["matched_auroc"] for s in shifted if not np.isnan(rows[s]["matched_auroc"])]
+            cells += [_fmt(float(np.mean(vals)) if vals else None), _fmt(rows[mix]["matched_auroc"] if mix else None)]
+        lines.append(f"| `{variant}` | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def sections(run: dict, methods: list[str]) -> list[str]:
+    """The Markdown sections of one policy run (empty when the run has neither part)."""
+    out: list[str] = []
+    t = mix_table(run, methods)
+    if t:
+        out += ["### The deployment mix (the `none` set pooled with shifted sets; pairs within a task)", "",
+                "The paper's U_t of every method on in-distribution and shifted rollouts together, as a robot in "
+                "use meets them; the share of shifted rollouts is in each column's heading. *oracle shift* scores "
+                "1 on shifted rollouts and 0 on in-distribution ones: the ceiling of a pure shift detector.", "",
+                t, ""]
+    t = relative_table(run, methods)
+    if t:
+        rel = run["baseline_relative"]
+        out += ["### Baseline-relative scores (u_t against the reference set's successes at the same point)", "",
+                f"Main variant `{rel['main']}` (BY:FORM:AGGREGATE, `pfd_gym.baseline`), fitted on the reference set "
+                "only; the threshold is calibrated on the calibration set through the same transform. Matched "
+                "AUROC [95% bootstrap interval]; the null row is an i.i.d. score through the same baseline, "
+                "window and metrics.", "", t, ""]
+        for title, table in (("Paired p-values", relative_pvalues(run)),
+                             ("Held-out false alarms of the baseline-relative scores",
+                              relative_false_alarms(run, methods)),
+                             ("Every variant (point estimates of the matched AUROC)", variant_table(run, methods))):
+            if table:
+                out += [f"#### {title}", "", table, ""]
+    return out
