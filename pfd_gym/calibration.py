@@ -136,3 +136,46 @@ class CalibrationRecord:
                 f"calibration record does not fit this monitor ({lines}); recalibrate with the current "
                 f"settings or build the monitor with the recorded ones"
             )
+
+
+def functional_band(fit_traces, quantile_traces, alpha: float = 0.05) -> dict[str, Any]:
+    """A time-varying threshold by functional conformal prediction (as SAFE calibrates one).
+
+    ``fit_traces`` and ``quantile_traces`` are the windowed U_t of two disjoint
+    halves of the successful calibration rollouts.  The first half fixes the
+    band's shape: ``center[t]`` and ``scale[t]``, the mean and standard
+    deviation of U_t at inference t over the rollouts that reach it (past the
+    last t that two of them reach, that t's; a scale below 1e-12 is 1e-12).
+    The second half fixes its height: ``q``, the split-conformal threshold
+    (:func:`conformal_threshold`) of each rollout's ``max_t (U_t - center[t]) / scale[t]``.
+    The alarm at inference t is ``U_t > center[t] + q * scale[t]``, i.e.
+    :func:`normalize_by_band`'s trace above ``q``; a new rollout from the
+    calibration distribution crosses the band anywhere with probability at
+    most alpha.  Returns ``{"center", "scale", "q"}``.
+
+    Example: two-inference successes whose U_t are (1, 5) and (3, 7):
+        >>> band = functional_band([[1.0, 5.0], [3.0, 7.0]], [[2.0, 6.0]] * 19, alpha=0.05)
+        >>> band["center"], band["scale"], band["q"]
+        ([2.0, 6.0], [1.0, 1.0], 0.0)
+    """
+    fit = [np.asarray(t, dtype=float).ravel() for t in fit_traces]
+    lengths = sorted((len(t) for t in fit), reverse=True)
+    if len(fit) < 2 or lengths[1] < 1:
+        raise ValueError("a functional band needs at least two calibration rollouts with inferences to fit its shape")
+    horizon = lengths[1]
+    center, scale = [], []
+    for t in range(horizon):
+        values = np.array([u[t] for u in fit if len(u) > t])
+        center.append(float(values.mean()))
+        scale.append(float(max(values.std(), 1e-12)))
+    band = {"center": center, "scale": scale, "q": 0.0}
+    peaks = [float(np.max(normalize_by_band(u, band))) for u in quantile_traces if len(u)]
+    band["q"] = conformal_threshold(peaks, alpha)
+    return band
+
+
+def normalize_by_band(trace, band: dict) -> np.ndarray:
+    """``(U_t - center[t]) / scale[t]`` (past the band's end, its last t): above ``band["q"]`` is an alarm."""
+    u = np.asarray(trace, dtype=float).ravel()
+    index = np.minimum(np.arange(len(u)), len(band["center"]) - 1)
+    return (u - np.asarray(band["center"])[index]) / np.asarray(band["scale"])[index]

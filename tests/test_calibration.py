@@ -1,5 +1,6 @@
 import json
 
+import numpy as np
 import pytest
 
 from pfd_gym.calibration import CalibrationRecord, conformal_threshold, min_calibration_rollouts
@@ -86,3 +87,24 @@ def test_a_record_from_before_the_options_reads_as_the_papers_setting(tmp_path):
         CalibrationRecord.load(path, monitor=settings_for(SETTINGS, 5, "mean"))
     with pytest.raises(ValueError, match="reduce: calibrated 'mean', now 'position'"):
         CalibrationRecord.load(path, monitor=dict(now, reduce="position"))
+
+
+def test_a_functional_band_holds_its_level_on_new_rollouts_and_follows_the_phase():
+    from pfd_gym.calibration import functional_band, normalize_by_band
+
+    rng = np.random.default_rng(0)
+    phase = np.array([1.0, 5.0, 1.0, 1.0])  # a peak every success has at inference 2
+
+    def draw(n):
+        return [phase + rng.normal(0, 0.2, 4) for _ in range(n)]
+
+    band = functional_band(draw(200), draw(200), alpha=0.1)
+    np.testing.assert_allclose(band["center"], phase, atol=0.05)
+    crossed = np.mean([normalize_by_band(u, band).max() > band["q"] for u in draw(4000)])
+    assert abs(crossed - 0.1) < 0.03  # the band is crossed anywhere by about alpha of new successes
+    # a rise of 1.0 at inference 4 crosses the band, though it stays far below the phase peak
+    rise = phase.copy()
+    rise[3] += 1.0
+    assert normalize_by_band(rise, band).max() > band["q"] and rise[3] < phase.max() / 2
+    with pytest.raises(ValueError, match="two calibration rollouts"):
+        functional_band([[1.0]], [[1.0]] * 20)

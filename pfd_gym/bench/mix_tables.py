@@ -132,6 +132,41 @@ def variant_table(run: dict, methods: list[str]) -> str | None:
     return "\n".join(lines)
 
 
+def over_time_table(run: dict) -> str | None:
+    """Matched Bal.Acc. at a constant threshold against a time-varying one, and the held-out false alarms."""
+    rel = run.get("baseline_relative") or {}
+    over = {m: e for m, e in (rel.get("over_time") or {}).items()
+            if not any("skipped" in v for v in e.values())}
+    if not over:
+        return None
+    names = list(rel["sets"])
+    main = rel["main"]
+    mix = run.get("deployment_mix") or {"methods": {}}
+    lines = _lines(["method", "score", "threshold"] + names + ["held-out false alarms"])
+    for m, per_score in over.items():
+        label = METHOD_LABELS.get(m, m)
+        constant = {
+            "paper": ({**run["methods"][m]["metrics"], **mix["methods"].get(m, {}).get("metrics", {})},
+                      run["methods"][m].get("false_alarm")),
+            "relative": (rel["variants"][main][m]["metrics"], rel["variants"][main][m].get("false_alarm")),
+        }
+        for score, entry in per_score.items():
+            score_label = "the paper's U_t" if score == "paper" else f"`{main}`"
+            rows, fa = constant[score]
+            lines.append(f"| {label} | {score_label} | constant | " + " | ".join(
+                _fmt(rows.get(n, {}).get("matched_balanced_accuracy")) for n in names) + f" | {_fa(fa)} |")
+            lines.append(f"| {label} | {score_label} | functional band | " + " | ".join(
+                _fmt(entry["metrics"][n].get("matched_balanced_accuracy")) for n in names)
+                + f" | {_fa(entry.get('false_alarm'))} |")
+    return "\n".join(lines)
+
+
+def _fa(fa: dict | None) -> str:
+    if not fa:
+        return "-"
+    return f"{fa['flagged']} / {fa['num_rollouts']} ({fa['low']:.3f}-{fa['high']:.3f})"
+
+
 def sections(run: dict, methods: list[str]) -> list[str]:
     """The Markdown sections of one policy run (empty when the run has neither part)."""
     out: list[str] = []
@@ -153,6 +188,8 @@ def sections(run: dict, methods: list[str]) -> list[str]:
         for title, table in (("Paired p-values", relative_pvalues(run)),
                              ("Held-out false alarms of the baseline-relative scores",
                               relative_false_alarms(run, methods)),
+                             ("Thresholds over time: matched Bal.Acc. at a constant threshold and at a functional "
+                              "conformal band (SAFE's; the calibration set split in two halves)", over_time_table(run)),
                              ("Every variant (point estimates of the matched AUROC)", variant_table(run, methods))):
             if table:
                 out += [f"#### {title}", "", table, ""]

@@ -209,6 +209,45 @@ class RelativeScores:
         return {"length": self.evaluate(cal, length, agg, False),
                 ORACLE: self.evaluate([np.zeros(len(c)) for c in cal], oracle, agg, True)}
 
+    def over_time(self, cal_raw: list, traces: dict[str, list], aggregate: str) -> dict:
+        """Alarms at a time-varying threshold (`pfd_gym.calibration.functional_band`) on the same U_t.
+
+        The calibration set is split by position (even members fit the band's
+        shape, odd ones its height); per set the metrics at that band, and the
+        held-out false alarms.
+        """
+        from ..calibration import functional_band, min_calibration_rollouts, normalize_by_band
+        from ..evaluation import heldout_false_alarm_rate, windowed
+
+        need = min_calibration_rollouts(self.cfg.alpha)
+        if len(cal_raw[1::2]) < need or len(cal_raw[0::2]) < 2:
+            return {"skipped": f"{len(cal_raw)} calibration rollouts: half of them is below the {need} of split "
+                               f"conformal at alpha={self.cfg.alpha}"}
+        w = self.cfg.window
+        cal = windowed(cal_raw, w, aggregate)
+        band = functional_band(cal[0::2], cal[1::2], self.cfg.alpha)
+        norm = lambda tr: [normalize_by_band(u, band) for u in windowed(tr, w, aggregate)]  # noqa: E731
+        cal_q = norm(cal_raw[1::2])
+        out = {"band": {"length": len(band["center"]), "q": band["q"]}, "metrics": {}}
+        keys = ("matched_balanced_accuracy", "matched_tpr", "tnr", "balanced_accuracy", "tpr", "threshold")
+        for name, row in self.evaluate_windowed(cal_q, {n: norm(t) for n, t in traces.items()}).items():
+            out["metrics"][name] = {k: row.get(k) for k in keys}
+        if "none" in traces:
+            held = [u for u, m in zip(norm(traces["none"]), self.run.sets["none"]) if m.success]
+            if held:
+                out["false_alarm"] = heldout_false_alarm_rate(cal_q, held, alpha=self.cfg.alpha, window=1)
+        return out
+
+    def evaluate_windowed(self, cal: list, traces: dict[str, list]) -> dict[str, dict]:
+        """:meth:`evaluate` on traces that are already U_t (window 1 is the identity)."""
+        from ..evaluation import calibrate_and_evaluate
+
+        out = {}
+        for name, tr in traces.items():
+            failed, groups, _ = self.labels(name)
+            out[name] = calibrate_and_evaluate(cal, tr, failed, alpha=self.cfg.alpha, window=1, groups=groups)
+        return out
+
     def describe(self, names: list[str]) -> dict[str, dict]:
         out = {}
         for n in names:
@@ -257,13 +296,23 @@ def baseline_relative(bench, run, main: dict[str, dict], variants: list[str]) ->
         for name, spec in main.items():
             traces = rel.relative(spec, variant, ["calibration", *names])
             entry = {"metrics": rel.evaluate(traces["calibration"], {n: traces[n] for n in names}, agg, is_main)}
-            if is_main and "none" in names:
-                entry["false_alarm"] = rel.false_alarm(traces["calibration"], traces["none"], agg)
+            if is_main:
                 kept[name] = traces
+                if "none" in names:
+                    entry["false_alarm"] = rel.false_alarm(traces["calibration"], traces["none"], agg)
             per_method[name] = entry
         out["variants"][variant] = per_method
     out["null"] = rel.null_ranges(main_variant, names, max(20, bench.config.null_draws // 4))
-    main_agg, paper_agg = parse_variant(main_variant)[1], bench.config.aggregate
+    # constant against time-varying thresholds on the same scores: PFD and RND, paper's and relative
+    main_agg = parse_variant(main_variant)[1]
+    out["over_time"] = {}
+    for name in [m for m in ("pfd", "rnd") if m in kept]:
+        paper = {n: rel.raw(main[name], n) for n in ["calibration", *names]}
+        out["over_time"][name] = {
+            "paper": rel.over_time(paper["calibration"], {n: paper[n] for n in names}, bench.config.aggregate),
+            "relative": rel.over_time(kept[name]["calibration"], {n: kept[name][n] for n in names}, main_agg),
+        }
+    paper_agg = bench.config.aggregate
     if "pfd" in kept:
         pv: dict[str, dict] = {}
         for n in [s for s in names if s != "none"]:
