@@ -45,8 +45,8 @@ import time
 import torch
 
 from pfd_gym import PFD
-from pfd_gym.monitors import AsyncMonitor
 from pfd_gym.memory import allocated_bytes
+from pfd_gym.monitors import AsyncMonitor
 from pfd_gym.policies import make_policy_from_config, tiny_smolvla_config
 from pfd_gym.policies.tiny_vlm import write_tiny_vlm
 

@@ -3,13 +3,12 @@
 import numpy as np
 import pytest
 import torch
+from conftest import _observation, _policy_batch, assert_same_weights, hook_count, raising_inside, snapshot
 
 from pfd_gym.monitors import MONITORS, ActivationNoise, AsyncMonitor, NotFittedError, make_monitor
 from pfd_gym.perturb import episode_generator, resolve_targets
 from pfd_gym.policies import make_processors
 from pfd_gym.scoring import chunk_variance
-
-from conftest import _observation, _policy_batch, assert_same_weights, hook_count, raising_inside, snapshot
 
 
 def _noise(policy, batch_size=2, seed=0):

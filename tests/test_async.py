@@ -5,13 +5,12 @@ import threading
 import numpy as np
 import pytest
 import torch
+from conftest import _observation, _policy_batch, assert_same_weights, hook_count, snapshot
+from test_wrapper import BlinkEnv, run_episode
 
 from pfd_gym import PFD, PFDMonitorVectorWrapper, PFDMonitorWrapper
 from pfd_gym.monitors import ACE, AsyncMonitor, Sampling, WorkerError, weights_fingerprint
 from pfd_gym.policies import make_processors, to_policy_batch
-
-from conftest import _observation, _policy_batch, assert_same_weights, hook_count, snapshot
-from test_wrapper import BlinkEnv, run_episode
 
 
 def _noise(policy, batch_size=2, seed=0):

@@ -3,9 +3,7 @@
 import json
 
 import pytest
-
 from lerobot_env_pfd_gym.options import parse_monitor_args, split_monitor_args
-
 from test_plugin import lerobot_eval  # the subprocess runner; the checkpoint fixture is in conftest.py
 
 

@@ -5,6 +5,8 @@ import math
 import numpy as np
 import pytest
 import torch
+from conftest import assert_same_weights, snapshot
+from test_baselines import _noise, _record
 
 from pfd_gym import PFD, CalibrationRecord
 from pfd_gym.baseline import InferenceBaseline, parse_baseline
@@ -12,9 +14,6 @@ from pfd_gym.calibration import settings_for
 from pfd_gym.controls import null_control
 from pfd_gym.evaluation import calibrate_and_evaluate
 from pfd_gym.monitors import RND, BaselineRelative, NotFittedError, make_monitor, score_rollouts
-
-from conftest import assert_same_weights, snapshot
-from test_baselines import _noise, _record
 
 
 # ---------------------------------------------------------------- the formulas
@@ -203,11 +202,11 @@ def test_a_calibration_record_names_its_baseline_and_is_refused_with_another(smo
 
 
 def test_the_wrapper_reports_the_relative_score_under_the_running_mean(smolvla):
+    from test_wrapper import BlinkEnv, run_episode
+
     from pfd_gym import PFDMonitorWrapper
     from pfd_gym.monitors import Recorder, ReferenceSet
     from pfd_gym.policies import make_processors
-
-    from test_wrapper import BlinkEnv, run_episode
 
     policy, _ = smolvla
     pre, _ = make_processors(policy.config)

@@ -3,12 +3,11 @@ import math
 import numpy as np
 import pytest
 import torch
+from test_wrapper import BlinkEnv, run_episode  # noqa: F401  (a non-manipulation env)
 
 from pfd_gym import PFD, PFDMonitorWrapper
 from pfd_gym.evaluation import calibrate_and_evaluate
 from pfd_gym.monitors import ACE, MONITORS, RND, PCAKMeans, Recorder, ReferenceSet, Sampling, make_monitor, score_rollouts
-
-from test_wrapper import BlinkEnv, run_episode  # noqa: F401  (a non-manipulation env)
 
 
 def _noise(policy, batch_size=2, seed=0):

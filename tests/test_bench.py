@@ -6,8 +6,8 @@ nothing.
 """
 
 import json
-import os
 import math
+import os
 import shutil
 
 import numpy as np
@@ -17,8 +17,8 @@ import torch
 from pfd_gym.bench import QUICK, BenchConfig, run_benchmark
 from pfd_gym.bench.config import METHODS, STRENGTHS, eval_seed, id_seed
 from pfd_gym.bench.jobs import load_shard
-from pfd_gym.bench.report import PAPER, main_table, plain_table
 from pfd_gym.bench.protocol import Bench
+from pfd_gym.bench.report import PAPER, main_table, plain_table
 from pfd_gym.monitors import score_rollouts
 from pfd_gym.seeds import BENCH_EVAL_SEED_BASE, BENCH_ID_SEED_BASE, SEEDS_PER_TASK
 
@@ -44,7 +44,8 @@ MINI = QUICK.replace(  # as the CLI builds it from the quick preset and MINI_ARG
 )
 MINI_ARGS = [
     "--policies", "tiny-random-smolvla", "--tasks", "drawer-open-v3", "--ref-per-task", "2", "--cal-per-task", "2",
-    "--eval-per-task", "2", "--shard-size", "4", "--max-episode-steps", "20", "--alpha", "0.34", "--sigma", "auto", "--sigma-grid", "0.05,0.5",
+    "--eval-per-task", "2", "--shard-size", "4", "--max-episode-steps", "20", "--alpha", "0.34", "--sigma", "auto",
+    "--sigma-grid", "0.05,0.5",
     "--sigma-sweep", "tiny-random-smolvla", "--k-ablation", "2,5", "--sigma-sensitivity", "--label-rule", "seed_parity",
     "--baseline-variants", "index:log_ratio:running_mean,embedding:z:padded_mean,index_pooled:ratio:mean",
 ]
@@ -412,7 +413,8 @@ def test_the_held_out_false_alarm_rate_counts_in_distribution_successes_above_th
         if not held:
             assert fa is None
             continue
-        cal = sorted(max(window_by_hand(u, config.window)) for u in _bench(config, root).raw_scores(run, entry["spec"], "calibration"))
+        stored = _bench(config, root).raw_scores(run, entry["spec"], "calibration")
+        cal = sorted(max(window_by_hand(u, config.window)) for u in stored)
         threshold = cal[math.ceil((len(cal) + 1) * (1 - config.alpha)) - 1]
         flagged = sum(max(window_by_hand(u, config.window)) > threshold for u in held)
         assert (fa["flagged"], fa["num_rollouts"]) == (flagged, len(held)) and fa["low"] <= fa["rate"] <= fa["high"]

@@ -192,7 +192,7 @@ def _successes(rng, n, scale=1.0):
 
 def test_false_alarm_rate_is_at_most_alpha_on_average_over_splits():
     rng = np.random.default_rng(0)
-    rates, covered = [], 0
+    rates = []
     for _ in range(400):
         out = heldout_false_alarm_rate(_successes(rng, 50), _successes(rng, 100), alpha=0.05)
         rates.append(out["rate"])

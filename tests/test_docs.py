@@ -6,10 +6,9 @@ import pkgutil
 
 import pytest
 import torch
+from conftest import _observation, _policy_batch
 
 import pfd_gym
-
-from conftest import _observation, _policy_batch
 
 
 def _modules():

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from test_plugin import lerobot_eval
 
 from pfd_gym.data import columns as C
-
-from test_plugin import lerobot_eval
 
 # ---------------------------------------------------------------- fast: the pieces, in-process
 
@@ -130,7 +129,6 @@ def _add(ds, k, success=False):
 
 def test_eval_recording_writes_the_wrappers_values_and_the_end_reason(tmp_path):
     from lerobot.datasets import LeRobotDataset
-
     from lerobot_env_pfd_gym.eval_recording import EvalRecording
 
     module, session = _rollout_module(), _Session()

@@ -3,9 +3,10 @@ options, and a threshold or fitted state belongs to the weights it was made with
 
 import pytest
 import torch
-
+from conftest import _observation
 from lerobot_env_pfd_gym.options import MonitorConfig
 from lerobot_env_pfd_gym.session import MonitorSession
+
 from pfd_gym import CalibrationRecord
 from pfd_gym.bench.jobs import build_monitor as bench_monitor
 from pfd_gym.bench.policies import load_policy
@@ -13,8 +14,6 @@ from pfd_gym.calibration import settings_for
 from pfd_gym.envs import METAWORLD_ACTION_SCALE
 from pfd_gym.monitors import MONITORS, Recorder, ReferenceSet, make_monitor, score_rollouts
 from pfd_gym.wrapper.tap import build_monitor as wrapper_monitor
-
-from conftest import _observation
 
 K, SIGMA, RND_EPOCHS = 3, 0.1, 20
 

@@ -5,10 +5,10 @@ import warnings
 
 import numpy as np
 import pytest
+from test_collect import OPTIONS, tiny_loaded
 
 from pfd_gym.data import handover_value as hv
 from pfd_gym.data.collect import collect
-from test_collect import OPTIONS, tiny_loaded
 
 TASK = "drawer-open-v3"
 BASE = 6_000_000

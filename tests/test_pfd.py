@@ -1,12 +1,11 @@
 import pytest
 import torch
+from conftest import assert_same_weights, explicitly_perturbed_chunks, hook_count, raising_inside, snapshot
 
 from pfd_gym import PFD
 from pfd_gym.memory import allocated_bytes, cpu_allocator_available
 from pfd_gym.perturb import resolve_targets
 from pfd_gym.scoring import chunk_variance
-
-from conftest import assert_same_weights, explicitly_perturbed_chunks, hook_count, raising_inside, snapshot
 
 
 def _noise(policy, batch_size=2, seed=0):

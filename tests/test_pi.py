@@ -9,13 +9,12 @@ with a local tokenizer.  Every forward below is lerobot's code.
 import pytest
 import torch
 import torch.nn.functional as F
+from conftest import assert_same_weights, explicitly_perturbed_chunks, hook_count, snapshot
 from torch import nn
 
 from pfd_gym import PFD
 from pfd_gym.monitors.sampling import Sampling
 from pfd_gym.policies.tiny_pi import make_tiny_pi_policy, make_tiny_pi_processors, tiny_pi_config
-
-from conftest import assert_same_weights, explicitly_perturbed_chunks, hook_count, snapshot
 
 KINDS = ["pi0", "pi05"]
 B = 2

@@ -9,7 +9,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from conftest import alarm_metrics_by_hand, auroc_by_hand, window_by_hand
 
 LEROBOT_EVAL = shutil.which("lerobot-eval", path=str(Path(sys.executable).parent))
@@ -96,9 +95,9 @@ def test_bad_monitor_options_get_lerobots_usual_error(checkpoint, tmp_path):
 
 @pytest.mark.slow
 def test_monitor_baseline_scores_relative_to_the_reference_set_under_the_running_mean(checkpoint, smolvla, tmp_path):
-    from pfd_gym.monitors import ReferenceSet
-
     from test_baselines import _record
+
+    from pfd_gym.monitors import ReferenceSet
 
     policy, batch = smolvla  # the same tiny config and seed as `checkpoint`: the same weights
     reference = _record(policy, batch, rollouts=2, steps=2)

@@ -3,8 +3,8 @@
 import json
 
 import pytest
-
 from lerobot_env_pfd_gym.checkpoints import fix_checkpoint_args
+
 from pfd_gym.policies.tiny_vlm import ASSETS_DIR
 
 

@@ -9,12 +9,12 @@ import time
 
 import numpy as np
 import pytest
+from test_rollout_robot import rollout_cmd  # the same command, robot and dataset flags
 
 import pfd_gym.envs  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
 from pfd_gym.data import columns as C
 from pfd_gym.scoring import sliding_window
 
-from test_rollout_robot import rollout_cmd  # the same command, robot and dataset flags
 SCORE_COLUMNS = list(C.monitor_features("pfd")) + [C.EPISODE_SEED, C.END_REASON]
 STEPS = 30  # the tiny SmolVLA executes 10 actions per chunk: inferences at frames 0, 10, 20
 
@@ -236,9 +236,8 @@ def test_without_monitor_the_plugin_hooks_nothing(monkeypatch):
     import lerobot.rollout
     import lerobot.rollout.context
     import lerobot.scripts.lerobot_rollout as script
-    from lerobot.datasets import LeRobotDataset
-
     import lerobot_env_pfd_gym
+    from lerobot.datasets import LeRobotDataset
 
     argv = ["lerobot-rollout", "--strategy.type=episodic"]
     assert lerobot_env_pfd_gym.install_rollout(argv) is None and argv == ["lerobot-rollout", "--strategy.type=episodic"]

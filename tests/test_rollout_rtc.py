@@ -17,14 +17,14 @@ import time
 import numpy as np
 import pytest
 import torch
+from conftest import _policy_batch, assert_same_weights, hook_count, raising_inside, snapshot, tiny_smolvla
+from test_rollout_monitor import SCORE_COLUMNS, column, lerobot_columns, load, run_env
+from test_rollout_robot import rollout_cmd
 
 import pfd_gym.envs  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
-from conftest import _policy_batch, assert_same_weights, hook_count, raising_inside, snapshot, tiny_smolvla
 from pfd_gym.data import columns as C
 from pfd_gym.scoring import sliding_window
 
-from test_rollout_monitor import SCORE_COLUMNS, column, lerobot_columns, load, run_env
-from test_rollout_robot import rollout_cmd
 
 # ---------------------------------------------------------------- in-process
 @pytest.fixture(scope="module")
@@ -117,10 +117,9 @@ def test_the_executed_chunk_is_rtcs_own_bitwise_and_the_variants_run_the_same_gu
 def test_pi_under_rtc_executes_rtcs_chunk_and_every_variant_is_guided(kind):
     """pi0 / pi0.5 (shrunken lerobot classes): the same guarantees through their predict_action_chunk."""
     from lerobot.policies.rtc.configuration_rtc import RTCConfig
+    from lerobot_env_pfd_gym.rtc import RTCTap, guided
 
     from pfd_gym.policies.tiny_pi import make_tiny_pi_policy, make_tiny_pi_processors, tiny_pi_config
-
-    from lerobot_env_pfd_gym.rtc import RTCTap, guided
 
     config = tiny_pi_config(kind)
     torch.manual_seed(0)
@@ -168,9 +167,9 @@ def test_guidance_is_repeated_per_variant_row_and_passed_verbatim_to_the_engines
 
 
 def test_async_mode_under_rtc_gives_the_same_chunk_and_score(rtc_policy):
-    from pfd_gym.monitors import AsyncMonitor
-
     from lerobot_env_pfd_gym.rtc import RTCTap
+
+    from pfd_gym.monitors import AsyncMonitor
 
     policy, batch = rtc_policy
     guidance = guidance_for(policy, delay=1, seed=5)
@@ -265,15 +264,14 @@ def test_a_policy_whose_guidance_cannot_reach_the_variants_is_refused():
 
 
 def test_a_threshold_calibrated_under_another_engine_is_refused_and_one_under_rtc_holds(rtc_policy, tmp_path):
-    from pfd_gym.calibration import CalibrationRecord
-    from pfd_gym.monitors import describe_policy
-
+    from lerobot.rollout.inference import RTCInferenceConfig
     from lerobot_env_pfd_gym.options import MonitorConfig
     from lerobot_env_pfd_gym.rollout_hooks import RolloutMonitor
     from lerobot_env_pfd_gym.rtc import rtc_settings
     from lerobot_env_pfd_gym.session import MonitorSession
 
-    from lerobot.rollout.inference import RTCInferenceConfig
+    from pfd_gym.calibration import CalibrationRecord
+    from pfd_gym.monitors import describe_policy
 
     policy, _ = rtc_policy
     rtc = rtc_settings(RTCInferenceConfig())
@@ -425,7 +423,6 @@ def replay(checkpoint, inputs, episode=0):
     """The monitor's scores, recomputed on the saved inputs of each inference, as the plugin builds the monitor."""
     from lerobot.policies.rtc.configuration_rtc import RTCConfig
     from lerobot.policies.smolvla.modeling_smolvla import SmolVLAPolicy
-
     from lerobot_env_pfd_gym.options import MonitorConfig
     from lerobot_env_pfd_gym.rtc import guided
     from lerobot_env_pfd_gym.session import MonitorSession

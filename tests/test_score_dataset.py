@@ -6,12 +6,11 @@ import warnings
 import numpy as np
 import pytest
 import torch
+from test_collect import OPTIONS, column, load, run, tiny_loaded
 
 from pfd_gym.calibration import CalibrationRecord, settings_for
 from pfd_gym.data import columns as C
 from pfd_gym.data.score_dataset import PLOT_FILE, SCORES_INFO, TABLE_FILE, main, score_dataset
-
-from test_collect import OPTIONS, column, load, run, tiny_loaded
 
 
 def score(root, loaded, out=None, **kwargs):

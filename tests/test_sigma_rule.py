@@ -7,12 +7,11 @@ import sys
 
 import pytest
 import torch
+from conftest import assert_same_weights, hook_count, snapshot
 
 from pfd_gym import PFD
 from pfd_gym.policies.evaluate_success import variant_runner
 from pfd_gym.sigma_rule import choose_sigma, competence_table
-
-from conftest import assert_same_weights, hook_count, snapshot
 
 
 def _rows(drops):

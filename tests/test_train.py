@@ -6,7 +6,6 @@ import json
 import os
 import subprocess
 import sys
-from pathlib import Path
 
 import pytest
 
@@ -19,7 +18,6 @@ from pfd_gym.policies.tiny_vlm import (
     vlm_text_layers,
 )
 from pfd_gym.policies.train import _cut_record, _summarise, prune_checkpoints
-
 
 
 def test_vlm_reference_is_repository_relative_and_resolves_anywhere(tmp_path, monkeypatch):

@@ -6,14 +6,13 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from conftest import assert_same_weights, snapshot
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 
 from pfd_gym import PFD, CalibrationRecord, PFDMonitorVectorWrapper, PFDMonitorWrapper
 from pfd_gym.calibration import settings_for
 from pfd_gym.policies import make_processors, to_policy_batch
-
-from conftest import assert_same_weights, snapshot
 
 KEYS = ("pfd_score", "pfd_raw_score", "pfd_alarm", "pfd_threshold", "pfd_inference", "pfd_terminated")
 

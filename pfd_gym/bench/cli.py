@@ -26,9 +26,9 @@ import time
 from pathlib import Path
 
 from ..envs import SHIFTS
-from ..scoring import AGGREGATES, REDUCTIONS
 from ..perturb.activation import DEFAULT_SIGMA as NOISE_SIGMA
 from ..perturb.policy_types import target_set_names
+from ..scoring import AGGREGATES, REDUCTIONS
 from .config import METHODS, OPTIONAL_METHODS, PRESETS, SIGMA_SETTINGS
 
 DEFAULT_HOME = Path(os.environ.get("PFD_GYM_BENCH", Path.home() / ".cache" / "pfd_gym" / "bench"))

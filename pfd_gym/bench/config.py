@@ -111,7 +111,8 @@ class BenchConfig:
     # "auto" (argmax of the in-distribution sweep), "preset" (the policy type's), a float, or {policy: ...}
     sigma: Any = "auto"
     sigma_rule: dict[str, str] = field(default_factory=dict)  # policy -> a pfd-choose-sigma --out (or its json)
-    sigma_grid: dict[str, list[float]] | list[float] | None = None  # by policy type, or one for all; None: the policy type's (perturb.policy_types)
+    # by policy type, or one for all; None: the policy type's (perturb.policy_types)
+    sigma_grid: dict[str, list[float]] | list[float] | None = None
     sigma_sweep_policies: list[str] | None = None  # None: every policy
     sigma_sensitivity: bool = False  # also score the grid on the shifted sets (reported, never used to choose)
     k_ablation: list[int] = field(default_factory=lambda: [2, 3, 4, 5])

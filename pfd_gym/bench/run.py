@@ -6,8 +6,8 @@ import json
 from pathlib import Path
 
 from .config import BenchConfig
-from .report import markdown, to_jsonable
 from .protocol import Bench
+from .report import markdown, to_jsonable
 from .store import write_json
 
 

@@ -236,7 +236,8 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--camera", default="oblique")
     parser.add_argument("--max-episode-steps", type=int, default=200)
     parser.add_argument("--action-noise", type=float, default=0.1)
-    parser.add_argument("--videos", action="store_true", help="store images as near-lossless MP4 (h264, yuv444p, crf 0): 3-4x faster to load")
+    parser.add_argument("--videos", action="store_true",
+                        help="store images as near-lossless MP4 (h264, yuv444p, crf 0): 3-4x faster to load")
     parser.add_argument("--overwrite", action="store_true")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message="Constant")  # Meta-World's expert gains

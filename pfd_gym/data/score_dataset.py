@@ -384,7 +384,8 @@ def score_dataset(
     record = None
     if calibrate is not None:
         u_max = [e.max_score for e in episodes if e.success and e.score_trace]
-        record = CalibrationRecord.from_scores(u_max, alpha, settings_for(mon, window, aggregate), policy=describe_policy(loaded.policy))
+        record = CalibrationRecord.from_scores(u_max, alpha, settings_for(mon, window, aggregate),
+                                               policy=describe_policy(loaded.policy))
         record.save(calibrate)
         if threshold is None:
             thr = float(record.threshold)

@@ -41,7 +41,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..scoring import action_conditional_entropy, ace_cell_size
+from ..scoring import ace_cell_size, action_conditional_entropy
 from .sampling import Sampling
 
 

@@ -17,7 +17,6 @@ from ..perturb.adapters import batch_size
 from ..perturb.policy_types import adapter_for, policy_type
 from ..scoring import REDUCTIONS, action_spread, check_option, check_position_dims, chunk_variance
 
-
 # per module: (what its state dict was when hashed, the hash); weak, so a freed module's entry goes with it
 _FINGERPRINTS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 

@@ -21,6 +21,7 @@ from ..perturb.policy_types import known_type, policy_type
 from .base import Monitor
 from .passes import capture_input
 
+
 class EmbeddingMonitor(Monitor):
     """A monitor whose score is a function of e_t; subclasses fit and score embeddings."""
 

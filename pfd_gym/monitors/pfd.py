@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import torch
 from torch import nn
 
 from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed

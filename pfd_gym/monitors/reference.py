@@ -18,7 +18,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from ..perturb.adapters import batch_size
 from .base import Monitor
 
 

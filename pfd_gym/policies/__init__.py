@@ -1,5 +1,11 @@
 """Policies pfd-gym builds, trains and ships."""
 
+from .checkpoints import (
+    CHECKPOINTS_DIR,
+    list_reference_policies,
+    load_reference_policy,
+    reference_policy_dir,
+)
 from .factory import (
     IMAGE_KEY,
     STATE_KEY,
@@ -9,12 +15,6 @@ from .factory import (
     tiny_act_config,
     tiny_smolvla_config,
     to_policy_batch,
-)
-from .checkpoints import (
-    CHECKPOINTS_DIR,
-    list_reference_policies,
-    load_reference_policy,
-    reference_policy_dir,
 )
 
 __all__ = [

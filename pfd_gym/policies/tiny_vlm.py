@@ -168,7 +168,7 @@ def write_tiny_vlm(
     extra_words: list[str] = (),
 ) -> Path:
     """Write config, tokenizer and processor of a small SmolVLM to ``path``."""
-    from tokenizers import Tokenizer, models, pre_tokenizers, normalizers
+    from tokenizers import Tokenizer, models, normalizers, pre_tokenizers
     from transformers import (
         PreTrainedTokenizerFast,
         SmolVLMConfig,
