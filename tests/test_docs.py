@@ -62,3 +62,18 @@ def test_docstring_examples_run(name, globs):
         runner.run(test)
     result = runner.summarize(verbose=False)
     assert result.failed == 0, f"{result.failed} of {result.attempted} examples failed in {name}"
+
+
+def test_the_readme_wrapper_example_runs(tmp_path, monkeypatch):
+    """The README's Python block, as a newcomer would paste it (from any directory)."""
+    import re
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    assert len(blocks) == 1 and "PFDMonitorWrapper" in blocks[0]
+    monkeypatch.chdir(tmp_path)
+    torch.manual_seed(0)
+    namespace: dict = {}
+    exec(compile(blocks[0], "README.md", "exec"), namespace)
+    assert namespace["info"]["pfd_episode"]["max_score"] > 0
