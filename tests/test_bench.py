@@ -938,5 +938,7 @@ def test_baseline_relative_results_carry_every_variant_and_the_main_ones_interva
     assert set(rel["null"]) == set(names) and all(len(rel["null"][n]["matched_auroc_range"]) == 2 for n in names)
     assert set(rel["pvalues"]) == set(names) - {"none"}
     assert set(rel["pvalues"]["none+all"]) == {"vs_paper_pfd", "vs_paper_rnd", "vs_relative_rnd"}
+    # two calibration rollouts cannot be split into a band's two halves: said, not computed
+    assert all("skipped" in e for per in rel["over_time"].values() for e in per.values())
     md = (root / "results.md").read_text()
     assert "### The deployment mix" in md and "### Baseline-relative scores" in md and "*oracle shift*" in md
