@@ -4,7 +4,7 @@
 # resumable (pfd-bench reuses its shards, pfd-eval-success resumes from its --json): run it again
 # until it has finished (e.g. once per working session):
 #
-#   setsid nohup bash scripts/bench_broad.sh > /dev/null 2>&1 < /dev/null &
+#   setsid nohup bash experiments/broad_policy/bench_broad.sh > /dev/null 2>&1 < /dev/null &
 #
 # 1. the length-controlled benchmark of smolvla_mw10 on the mw4 tasks, the sets and seeds of
 #    smolvla_mw4's full run (its first 50 evaluation seeds per task and shift), PFD and the two
@@ -17,7 +17,7 @@
 # Runs at the lowest priority (nice 19, also its session's autogroup). Log: $OUT/bench_broad.log.
 # Settings (environment variables): OUT, BENCH_OUT, WORKERS, STAGES (e.g. "2 3").
 set -euo pipefail
-cd "$(dirname "${BASH_SOURCE[0]}")/.."
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 BIN=${BIN:-.venv/bin}
 OUT=${OUT:-$HOME/.cache/pfd_gym/broad}

@@ -1,6 +1,6 @@
 """Draw the pictures of docs/envs.md: each shift next to the training distribution.
 
-    python scripts/make_env_figures.py [--out docs/img] [--size 128] [--suite mw4]
+    python experiments/env_figures/make_env_figures.py [--out docs/img] [--size 128] [--suite mw4]
 
 Writes ``shift_<name>.png`` for pos, env and obj (one row per suite task:
 ``none`` first, then three shifted episodes) and ``suite_<suite>.png`` (every

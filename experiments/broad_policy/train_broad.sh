@@ -5,7 +5,7 @@
 # the target step is reached. Safe to run again and again (e.g. once per working
 # session, in the background):
 #
-#   setsid nohup bash scripts/train_broad.sh > /dev/null 2>&1 < /dev/null &
+#   setsid nohup bash experiments/broad_policy/train_broad.sh > /dev/null 2>&1 < /dev/null &
 #
 # Runs at the lowest priority (nice 19, also its session's autogroup) with 2 torch threads and
 # OMP_WAIT_POLICY=PASSIVE.
@@ -13,7 +13,7 @@
 # Settings (environment variables, defaults below): DATA, HOME_DIR, STEPS, SAVE_FREQ,
 # EPISODES, PY.
 set -euo pipefail
-cd "$(dirname "${BASH_SOURCE[0]}")/.."
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 PY=${PY:-.venv/bin/python}
 DATA=${DATA:-$HOME/.cache/pfd_gym/datasets/mw10}

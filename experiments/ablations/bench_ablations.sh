@@ -4,7 +4,7 @@
 # stage scores only its new shards and the last one's results.md holds every table. Every shard is
 # a file, so the script resumes where it stopped: run it again (e.g. once per working session):
 #
-#   setsid nohup bash scripts/bench_ablations.sh > /dev/null 2>&1 < /dev/null &
+#   setsid nohup bash experiments/ablations/bench_ablations.sh > /dev/null 2>&1 < /dev/null &
 #
 # The first run starts from a copy of the full run's directory (its shards hard-linked), $FULL (made by
 # `pfd-bench --full --sigma $SIGMA --workers 2 --out $FULL`), so the recordings and the main tables' scores are
@@ -13,7 +13,7 @@
 # Log: $OUT.log. Settings (environment variables): FULL, OUT, WORKERS, STAGES (e.g. "1 2"), SIGMA (the
 # main tables' sigma; default the presets of the full run's day, 0.1 / 0.05, at which stage 1 was measured).
 set -euo pipefail
-cd "$(dirname "${BASH_SOURCE[0]}")/.."
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 BENCH=${BENCH:-.venv/bin/pfd-bench}
 FULL=${FULL:-$HOME/.cache/pfd_gym/bench/full_v4}

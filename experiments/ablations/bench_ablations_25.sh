@@ -7,7 +7,7 @@
 # before in the same --out, so it scores only its new shards, and its results.json is copied to
 # $OUT.stage<N>.json. Resumable: run it again and finished shards are reused.
 #
-#   setsid nohup bash scripts/bench_ablations_25.sh > /dev/null 2>&1 < /dev/null &
+#   setsid nohup bash experiments/ablations/bench_ablations_25.sh > /dev/null 2>&1 < /dev/null &
 #
 # Log: $OUT.log. Settings (environment variables): OUT, WORKERS, STAGES (e.g. "0 1"), GRID (the
 # sensitivity's sigmas, default 0.05,0.1,0.2; the docs' wider curve: GRID=0.02,0.05,0.1,0.2,0.5), and CUMULATIVE
@@ -15,7 +15,7 @@
 # earlier stages' shards, e.g. STAGES="0 4" CUMULATIVE=0, it does not re-score them; its results.json
 # then holds stage 0's tables and its own).
 set -euo pipefail
-cd "$(dirname "${BASH_SOURCE[0]}")/.."
+cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 BENCH=${BENCH:-.venv/bin/pfd-bench}
 OUT=${OUT:-$HOME/.cache/pfd_gym/bench/sigma_sens}
