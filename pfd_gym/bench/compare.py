@@ -19,7 +19,9 @@ from pathlib import Path
 from typing import Any
 
 from .config import ALL_METHODS, METHOD_LABELS
-from .report import CONTROL_LABELS, _fmt, _with_ci
+from .report import CONTROL_LABELS
+from .tables import fmt as _fmt
+from .tables import with_ci as _with_ci
 
 
 def load_runs(paths: list[str | Path], policies: list[str] | None = None) -> list[dict]:

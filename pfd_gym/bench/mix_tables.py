@@ -6,22 +6,16 @@ import numpy as np
 
 from .config import METHOD_LABELS
 from .relative import ORACLE
-
-
-def _fmt(value, digits: int = 3) -> str:
-    if value is None or (isinstance(value, float) and np.isnan(value)):
-        return "-"
-    return f"{value:.{digits}f}"
+from .tables import false_alarm_table, fmt, with_ci
 
 
 def _ci(row: dict) -> str:
-    lo, hi = row.get("matched_auroc_ci", [None, None])
-    return f"{_fmt(row.get('matched_auroc'))} [{_fmt(lo)}, {_fmt(hi)}]"
+    return with_ci(row, "matched_auroc")
 
 
 def _null(row: dict) -> str:
     lo, hi = row.get("matched_auroc_range", [None, None])
-    return f"{_fmt(row.get('matched_auroc'))} ({_fmt(lo)}-{_fmt(hi)})"
+    return f"{fmt(row.get('matched_auroc'))} ({fmt(lo)}-{fmt(hi)})"
 
 
 def _header(names: list[str], sets: dict) -> list[str]:
@@ -48,16 +42,16 @@ def mix_table(run: dict, methods: list[str]) -> str | None:
     for m in [m for m in methods if m in mix["methods"]]:
         rows = mix["methods"][m]["metrics"]
         lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(
-            f"{_ci(rows[n])} / {_fmt(rows[n].get('matched_balanced_accuracy'))}" for n in names) + " |")
+            f"{_ci(rows[n])} / {fmt(rows[n].get('matched_balanced_accuracy'))}" for n in names) + " |")
     controls = mix["controls"]
     lines.append("| *length* (control) | " + " | ".join(
-        f"{_fmt(controls['length'][n].get('matched_auroc'))} / "
-        f"{_fmt(controls['length'][n].get('matched_balanced_accuracy'))}" for n in names) + " |")
+        f"{fmt(controls['length'][n].get('matched_auroc'))} / "
+        f"{fmt(controls['length'][n].get('matched_balanced_accuracy'))}" for n in names) + " |")
     lines.append("| *null* (control), mean (95% range) | " + " | ".join(
-        f"{_null(controls['null'][n])} / {_fmt(controls['null'][n].get('matched_balanced_accuracy'))}"
+        f"{_null(controls['null'][n])} / {fmt(controls['null'][n].get('matched_balanced_accuracy'))}"
         for n in names) + " |")
     lines.append("| *oracle shift* (control: 1 on shifted rollouts) | " + " | ".join(
-        f"{_ci(controls[ORACLE][n])} / {_fmt(controls[ORACLE][n].get('matched_balanced_accuracy'))}"
+        f"{_ci(controls[ORACLE][n])} / {fmt(controls[ORACLE][n].get('matched_balanced_accuracy'))}"
         for n in names) + " |")
     return "\n".join(lines)
 
@@ -94,21 +88,13 @@ def relative_pvalues(run: dict) -> str | None:
     lines = _lines(["PFD `" + rel["main"] + "`"] + names)
     for key, label in keys:
         if any(key in pv[n] for n in names):
-            lines.append(f"| p({label}) | " + " | ".join(_fmt(pv[n].get(key)) for n in names) + " |")
+            lines.append(f"| p({label}) | " + " | ".join(fmt(pv[n].get(key)) for n in names) + " |")
     return "\n".join(lines)
 
 
 def relative_false_alarms(run: dict, methods: list[str]) -> str | None:
     rel = run.get("baseline_relative") or {}
-    entries = rel.get("variants", {}).get(rel.get("main"), {})
-    rows = [(m, entries[m].get("false_alarm")) for m in methods if m in entries and entries[m].get("false_alarm")]
-    if not rows:
-        return None
-    lines = _lines(["method", "flagged / held-out successes", "rate", "95% interval", "alpha"])
-    for m, fa in rows:
-        lines.append(f"| {METHOD_LABELS.get(m, m)} | {fa['flagged']} / {fa['num_rollouts']} | {fa['rate']:.3f} "
-                     f"| {fa['low']:.3f}-{fa['high']:.3f} | {fa['alpha']:g} |")
-    return "\n".join(lines)
+    return false_alarm_table(rel.get("variants", {}).get(rel.get("main"), {}), methods)
 
 
 def variant_table(run: dict, methods: list[str]) -> str | None:
@@ -127,7 +113,7 @@ def variant_table(run: dict, methods: list[str]) -> str | None:
         for m in present:
             rows = per_method[m]["metrics"]
             vals = [rows[s]["matched_auroc"] for s in shifted if not np.isnan(rows[s]["matched_auroc"])]
-            cells += [_fmt(float(np.mean(vals)) if vals else None), _fmt(rows[mix]["matched_auroc"] if mix else None)]
+            cells += [fmt(float(np.mean(vals)) if vals else None), fmt(rows[mix]["matched_auroc"] if mix else None)]
         lines.append(f"| `{variant}` | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -154,9 +140,9 @@ def over_time_table(run: dict) -> str | None:
             score_label = "the paper's U_t" if score == "paper" else f"`{main}`"
             rows, fa = constant[score]
             lines.append(f"| {label} | {score_label} | constant | " + " | ".join(
-                _fmt(rows.get(n, {}).get("matched_balanced_accuracy")) for n in names) + f" | {_fa(fa)} |")
+                fmt(rows.get(n, {}).get("matched_balanced_accuracy")) for n in names) + f" | {_fa(fa)} |")
             lines.append(f"| {label} | {score_label} | functional band | " + " | ".join(
-                _fmt(entry["metrics"][n].get("matched_balanced_accuracy")) for n in names)
+                fmt(entry["metrics"][n].get("matched_balanced_accuracy")) for n in names)
                 + f" | {_fa(entry.get('false_alarm'))} |")
     return "\n".join(lines)
 

@@ -124,14 +124,18 @@ class RelativeScores:
         return {n: baseline.transform(get(n), self.labels(n)[1], self.embeddings(n) if by_embedding else None)
                 for n in names}
 
-    def evaluate(self, cal: list, traces: dict[str, list], aggregate: str, intervals: bool) -> dict[str, dict]:
-        """Metrics of every set of ``traces`` at the threshold of ``cal`` (and their bootstrap intervals)."""
+    def evaluate(self, cal: list, traces: dict[str, list], aggregate: str, intervals: bool,
+                 window: int | None = None) -> dict[str, dict]:
+        """Metrics of every set of ``traces`` at the threshold of ``cal`` (and their bootstrap intervals).
+
+        ``window`` defaults to the config's; 1 (the identity) for traces that are already U_t.
+        """
         from ..evaluation import calibrate_and_evaluate
 
         out = {}
         for name, tr in traces.items():
             failed, groups, _ = self.labels(name)
-            out[name] = calibrate_and_evaluate(cal, tr, failed, alpha=self.cfg.alpha, window=self.cfg.window,
+            out[name] = calibrate_and_evaluate(cal, tr, failed, alpha=self.cfg.alpha, window=window or self.cfg.window,
                                                groups=groups, aggregate=aggregate)
             if intervals:
                 out[name]["matched_auroc_ci"] = self.matched_interval(tr, failed, groups, aggregate)
@@ -147,11 +151,12 @@ class RelativeScores:
                                     n_boot=self.cfg.n_boot, seed=0)
         return [low, high]
 
-    def false_alarm(self, cal: list, none_traces: list, aggregate: str) -> dict | None:
+    def false_alarm(self, cal: list, none_traces: list, aggregate: str, window: int | None = None) -> dict | None:
+        """Held-out false alarms on the ``none`` set's successes (None without any); ``window`` as in :meth:`evaluate`."""
         from ..evaluation import heldout_false_alarm_rate
 
         held = [u for u, m in zip(none_traces, self.run.sets["none"]) if m.success]
-        return heldout_false_alarm_rate(cal, held, alpha=self.cfg.alpha, window=self.cfg.window,
+        return heldout_false_alarm_rate(cal, held, alpha=self.cfg.alpha, window=window or self.cfg.window,
                                         aggregate=aggregate) if held else None
 
     def pvalue(self, a: list, b: list, name: str, agg_a: str, agg_b: str) -> float:
@@ -217,7 +222,7 @@ class RelativeScores:
         held-out false alarms.
         """
         from ..calibration import functional_band, min_calibration_rollouts, normalize_by_band
-        from ..evaluation import heldout_false_alarm_rate, windowed
+        from ..evaluation import windowed
 
         need = min_calibration_rollouts(self.cfg.alpha)
         if len(cal_raw[1::2]) < need or len(cal_raw[0::2]) < 2:
@@ -230,22 +235,13 @@ class RelativeScores:
         cal_q = norm(cal_raw[1::2])
         out = {"band": {"length": len(band["center"]), "q": band["q"]}, "metrics": {}}
         keys = ("matched_balanced_accuracy", "matched_tpr", "tnr", "balanced_accuracy", "tpr", "threshold")
-        for name, row in self.evaluate_windowed(cal_q, {n: norm(t) for n, t in traces.items()}).items():
+        normalized = {n: norm(t) for n, t in traces.items()}
+        for name, row in self.evaluate(cal_q, normalized, "padded_mean", False, window=1).items():
             out["metrics"][name] = {k: row.get(k) for k in keys}
-        if "none" in traces:
-            held = [u for u, m in zip(norm(traces["none"]), self.run.sets["none"]) if m.success]
-            if held:
-                out["false_alarm"] = heldout_false_alarm_rate(cal_q, held, alpha=self.cfg.alpha, window=1)
-        return out
-
-    def evaluate_windowed(self, cal: list, traces: dict[str, list]) -> dict[str, dict]:
-        """:meth:`evaluate` on traces that are already U_t (window 1 is the identity)."""
-        from ..evaluation import calibrate_and_evaluate
-
-        out = {}
-        for name, tr in traces.items():
-            failed, groups, _ = self.labels(name)
-            out[name] = calibrate_and_evaluate(cal, tr, failed, alpha=self.cfg.alpha, window=1, groups=groups)
+        if "none" in normalized:
+            fa = self.false_alarm(cal_q, normalized["none"], "padded_mean", window=1)
+            if fa:
+                out["false_alarm"] = fa
         return out
 
     def describe(self, names: list[str]) -> dict[str, dict]:

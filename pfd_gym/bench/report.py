@@ -16,8 +16,10 @@ from typing import Any
 import numpy as np
 
 from ..metrics import detection_time_is_reportable, format_detection_time
+from . import tables
 from .config import METHOD_LABELS, SHIFTED
 from .mix_tables import sections as mix_sections
+from .tables import fmt, with_ci
 
 #: The paper's own numbers (PFD on LIBERO-PRO with pi0.5, K = 5; docs/method.md, last section). Theirs, not ours.
 PAPER = {
@@ -70,12 +72,6 @@ def assemble(results: dict) -> dict:
 
 
 # --------------------------------------------------------------------------- formatting
-def _fmt(value, digits=3) -> str:
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "-"
-    return f"{value:.{digits}f}"
-
-
 def _mark(cells: list[dict], higher_better: bool) -> None:
     """Bold the best, underline the second best of a column (by the displayed value)."""
     scored = [c for c in cells if c.get("rank_value") is not None]
@@ -88,7 +84,7 @@ def _mark(cells: list[dict], higher_better: bool) -> None:
 
 
 def _cell(value, digits=3, rankable=True) -> dict:
-    text = _fmt(value, digits)
+    text = fmt(value, digits)
     ok = rankable and text != "-"
     return {"text": text, "rank_value": round(value, digits) if ok else None}
 
@@ -197,15 +193,9 @@ def null_ranges(run: dict) -> str:
         r = null.get(s, {})
         a, m = r.get("auroc_range", [None, None]), r.get("matched_auroc_range", [None, None])
         b = r.get("matched_balanced_accuracy_range", [None, None])
-        parts.append(f"`{s}` matched AUROC {_fmt(m[0])}-{_fmt(m[1])}, matched Bal.Acc. {_fmt(b[0])}-{_fmt(b[1])}, "
-                     f"AUROC {_fmt(a[0])}-{_fmt(a[1])}")
+        parts.append(f"`{s}` matched AUROC {fmt(m[0])}-{fmt(m[1])}, matched Bal.Acc. {fmt(b[0])}-{fmt(b[1])}, "
+                     f"AUROC {fmt(a[0])}-{fmt(a[1])}")
     return "95% range of the null control across its draws: " + "; ".join(parts) + "." if parts else ""
-
-
-def _with_ci(r: dict, key: str, ci: str = "_ci") -> str:
-    """``value [low, high]`` of ``r[key]`` and ``r[key + ci]``."""
-    lo, hi = r.get(f"{key}{ci}", [None, None])
-    return f"{_fmt(r.get(key))} [{_fmt(lo)}, {_fmt(hi)}]"
 
 
 def interval_table(run: dict, methods: list[str]) -> str:
@@ -222,7 +212,7 @@ def interval_table(run: dict, methods: list[str]) -> str:
         for s in shifts:
             r = run["methods"][m]["metrics"][s]
             p = beats.get(m, {}).get(s)
-            cells += [_with_ci(r, "auroc"), _with_ci(r, "matched_auroc"), "" if p is None else _fmt(p)]
+            cells += [with_ci(r, "auroc"), with_ci(r, "matched_auroc"), "" if p is None else fmt(p)]
         lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -243,22 +233,14 @@ def shift_detection_table(run: dict, methods: list[str]) -> str | None:
                 e = detection[m].get(s, {}).get(key, {})
                 lo, hi = e.get("ci", [None, None])
                 nlo, nhi = e.get("null_range", [None, None])
-                cells.append(f"{_fmt(e.get('auroc'))} [{_fmt(lo)}, {_fmt(hi)}] ({_fmt(nlo)}-{_fmt(nhi)})")
+                cells.append(f"{fmt(e.get('auroc'))} [{fmt(lo)}, {fmt(hi)}] ({fmt(nlo)}-{fmt(nhi)})")
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def false_alarm_table(run: dict, methods: list[str]) -> str | None:
     """Per method: the share of held-out in-distribution successes the conformal threshold flags, with its 95% interval."""
-    rows = [(m, run["methods"][m].get("false_alarm")) for m in methods if m in run["methods"]]
-    rows = [(m, fa) for m, fa in rows if fa]
-    if not rows:
-        return None
-    lines = ["| method | flagged / held-out successes | rate | 95% interval | alpha |", "|---|---|---|---|---|"]
-    for m, fa in rows:
-        lines.append(f"| {METHOD_LABELS.get(m, m)} | {fa['flagged']} / {fa['num_rollouts']} | {fa['rate']:.3f} "
-                     f"| {fa['low']:.3f}-{fa['high']:.3f} | {fa['alpha']:g} |")
-    return "\n".join(lines)
+    return tables.false_alarm_table(run["methods"], methods)
 
 
 def none_table(run: dict, methods: list[str]) -> str | None:
@@ -284,8 +266,8 @@ def after_success_table(run: dict) -> str | None:
     lines = ["| shift | successes | steps after the first success still successful | successful at the end "
              "| PFD mean U_t up to the first success | after it | in failures |", "|---|---|---|---|---|---|---|"]
     for shift, r in rows.items():
-        lines.append(f"| {shift} | {r['successes']} | {_fmt(r['success_kept'], 2)} | {_fmt(r['final_success'], 2)} "
-                     f"| {_fmt(r['u_before'], 4)} | {_fmt(r['u_after'], 4)} | {_fmt(r['u_failures'], 4)} |")
+        lines.append(f"| {shift} | {r['successes']} | {fmt(r['success_kept'], 2)} | {fmt(r['final_success'], 2)} "
+                     f"| {fmt(r['u_before'], 4)} | {fmt(r['u_after'], 4)} | {fmt(r['u_failures'], 4)} |")
     return "\n".join(lines)
 
 
@@ -370,14 +352,14 @@ def _ablation_table(run: dict, rows: list[tuple[str, dict, bool]], extra: tuple[
         for s in shifts:
             r = entry["metrics"].get(s, {})
             if not control:
-                cell = _with_ci(r, "matched_auroc")
+                cell = with_ci(r, "matched_auroc")
             elif "matched_auroc_range" in r:
-                cell = _with_ci(r, "matched_auroc", "_range")
+                cell = with_ci(r, "matched_auroc", "_range")
             else:
-                cell = _fmt(r.get("matched_auroc"))
+                cell = fmt(r.get("matched_auroc"))
             p = (entry.get("pvalue_vs_main") or {}).get(s)
-            cells += [cell, "" if p is None else _fmt(p)]
-        cells.append(_fmt(entry.get("average", {}).get("matched_auroc")))
+            cells += [cell, "" if p is None else fmt(p)]
+        cells.append(fmt(entry.get("average", {}).get("matched_auroc")))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -434,7 +416,7 @@ def reduce_table(run: dict, methods: list[str]) -> str | None:
         return None
     rows = _setting_rows(ablation, methods, lambda m, r: f"{METHOD_LABELS.get(m, m)}, reduce={r}")
     table = _ablation_table(run, rows + _control_rows(run.get("controls", {})),
-                            ("rank correlation of u_t with the main's", lambda e: _fmt(e.get("rank_correlation_vs_main"))
+                            ("rank correlation of u_t with the main's", lambda e: fmt(e.get("rank_correlation_vs_main"))
                              if "rank_correlation_vs_main" in e else ""))
     spreads = [(m, e["action_spread"]) for per in ablation.values() for m, e in per.items() if e.get("action_spread")]
     if spreads:
@@ -521,13 +503,13 @@ def paper_table(results: dict, methods: list[str]) -> str:
                 row += [{"text": "n/a", "rank_value": None}] * 3
             else:
                 a = m["average"]
-                row += [{"text": _fmt(a["auroc"]), "rank_value": None},
-                        {"text": _fmt(a["balanced_accuracy"]), "rank_value": None},
-                        {"text": _fmt(a["detection_time"], 2), "rank_value": None}]
+                row += [{"text": fmt(a["auroc"]), "rank_value": None},
+                        {"text": fmt(a["balanced_accuracy"]), "rank_value": None},
+                        {"text": fmt(a["detection_time"], 2), "rank_value": None}]
         p = PAPER["average"].get(method, {})
-        row += [{"text": _fmt(p.get("auroc")), "rank_value": None},
-                {"text": _fmt(p.get("balanced_accuracy")), "rank_value": None},
-                {"text": _fmt(p.get("detection_time"), 2), "rank_value": None}]
+        row += [{"text": fmt(p.get("auroc")), "rank_value": None},
+                {"text": fmt(p.get("balanced_accuracy")), "rank_value": None},
+                {"text": fmt(p.get("detection_time"), 2), "rank_value": None}]
         rows.append(row)
     return _table(header, rows, [None] * len(header))
 

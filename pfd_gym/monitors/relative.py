@@ -136,8 +136,6 @@ class BaselineRelative(Monitor):
         One entry and B rows are B consecutive inferences of that episode, as
         `score_rollouts` batches a recorded rollout.
         """
-        if self._episodes is None:
-            self.reset()
         if len(self._index) == B:
             indices = list(self._index)
             self._index = [j + 1 for j in self._index]
@@ -156,7 +154,7 @@ class BaselineRelative(Monitor):
 
     def _ready(self) -> None:
         self.check_is_fitted()
-        if self.monitor._episodes is None:  # the wrapped monitor follows this one's episodes
+        if self._episodes is None or self.monitor._episodes is None:  # the wrapped monitor follows these episodes
             self.reset()
 
     @torch.no_grad()
