@@ -21,11 +21,8 @@ OUT=${OUT:-$HOME/.cache/pfd_gym/bench/ablations}
 WORKERS=${WORKERS:-2}
 STAGES=${STAGES:-"1 2 3 4 5"}
 SIGMA=${SIGMA:-smolvla_mw4=0.1,act_mw4=0.05}
-export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE
-[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
-exec 9> "$OUT.lock"
-flock -n 9 || { echo "bench_ablations.sh: another instance holds $OUT.lock" >&2; exit 1; }
-log() { echo "[$(date -Is)] $*" >> "$OUT.log"; }
+source experiments/background.sh
+background_start "$OUT.lock" "$OUT.log"
 
 if [ ! -d "$OUT" ]; then
     [ -f "$FULL/results.json" ] || { echo "no full run in $FULL: run pfd-bench --full --sigma $SIGMA --out $FULL first" >&2; exit 1; }

@@ -22,11 +22,8 @@ OUT=${OUT:-$HOME/.cache/pfd_gym/bench/sigma_sens}
 WORKERS=${WORKERS:-2}
 STAGES=${STAGES:-"0 1 2 3 4"}
 GRID=${GRID:-0.05,0.1,0.2}
-export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE
-[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
-exec 9> "$OUT.lock"
-flock -n 9 || { echo "bench_ablations_25.sh: another instance holds $OUT.lock" >&2; exit 1; }
-log() { echo "[$(date -Is)] $*" >> "$OUT.log"; }
+source experiments/background.sh
+background_start "$OUT.lock" "$OUT.log"
 
 base=(--full --methods pfd --eval-per-task 25 --sigma-sensitivity --sigma-grid "$GRID")
 stage_args=(

@@ -24,12 +24,8 @@ OUT=${OUT:-$HOME/.cache/pfd_gym/broad}
 BENCH_OUT=${BENCH_OUT:-$HOME/.cache/pfd_gym/bench/smolvla_mw10_on_mw4}
 WORKERS=${WORKERS:-2}
 STAGES=${STAGES:-"1 2 3 4 5"}
-export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE
-[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
-mkdir -p "$OUT"
-exec 9> "$OUT/lock"
-flock -n 9 || { echo "bench_broad.sh: another instance holds $OUT/lock" >&2; exit 1; }
-log() { echo "[$(date -Is)] $*" >> "$OUT/bench_broad.log"; }
+source experiments/background.sh
+background_start "$OUT/lock" "$OUT/bench_broad.log"
 run() {
     log "$*"
     rc=0

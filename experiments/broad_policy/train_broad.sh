@@ -24,18 +24,8 @@ STEPS=${STEPS:-20000}        # the target; a resumed segment continues to it
 SAVE_FREQ=${SAVE_FREQ:-100}  # a checkpoint every few minutes
 EPISODES=${EPISODES:-150}    # demonstrations per task
 
-export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE TOKENIZERS_PARALLELISM=false
-# With the kernel's autogroup scheduling (on by default in desktop and many server kernels),
-# nice acts only within a session: a job started with setsid competes as an equal with every
-# other session however niced. Lowering the session's own autogroup makes nice mean "yield".
-[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
-mkdir -p "$HOME_DIR"
-exec 9> "$HOME_DIR/lock"
-if ! flock -n 9; then
-    echo "train_broad.sh: another instance holds $HOME_DIR/lock" >&2
-    exit 1
-fi
-log() { echo "[$(date -Is)] $*" >> "$HOME_DIR/train.log"; }
+source experiments/background.sh
+background_start "$HOME_DIR/lock" "$HOME_DIR/train.log"
 
 # 1. demonstrations (pfd-record writes meta/pfd_gym_record.json only when it is done)
 if [ ! -f "$DATA/meta/pfd_gym_record.json" ]; then

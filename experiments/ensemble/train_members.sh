@@ -22,16 +22,8 @@ SEEDS=${SEEDS:-1001 1002 1003 1004}
 STEPS=${STEPS:-9000}
 SAVE_FREQ=${SAVE_FREQ:-500}   # a checkpoint every few minutes
 
-export HF_HUB_OFFLINE=1 OMP_WAIT_POLICY=PASSIVE TOKENIZERS_PARALLELISM=false
-# with autogroup scheduling, nice acts only within a session: lower the session's own group too
-[ -w /proc/self/autogroup ] && echo 19 > /proc/self/autogroup 2>/dev/null || true
-mkdir -p "$HOME_DIR"
-exec 9> "$HOME_DIR/lock"
-if ! flock -n 9; then
-    echo "train_members.sh: another instance holds $HOME_DIR/lock" >&2
-    exit 1
-fi
-log() { echo "[$(date -Is)] $*" >> "$HOME_DIR/train.log"; }
+source experiments/background.sh
+background_start "$HOME_DIR/lock" "$HOME_DIR/train.log"
 
 # 1. the shipped member's demonstrations (pfd-record writes meta/pfd_gym_record.json when done)
 if [ ! -f "$DATA/meta/pfd_gym_record.json" ]; then
