@@ -7,7 +7,8 @@ import pytest
 import torch
 from sklearn.exceptions import NotFittedError
 
-from pfd_gym.monitors import ACE, Recorder, ReferenceSet, score_rollouts
+from pfd_gym.monitors import ACE, ReferenceSet, score_rollouts
+from pfd_gym.monitors import InputRecorder as Recorder
 from pfd_gym.scoring import ace_cell_size, action_conditional_entropy
 
 

@@ -205,7 +205,8 @@ def test_the_wrapper_reports_the_relative_score_under_the_running_mean(smolvla):
     from test_wrapper import BlinkEnv, run_episode
 
     from pfd_gym import PFDMonitorWrapper
-    from pfd_gym.monitors import Recorder, ReferenceSet
+    from pfd_gym.monitors import InputRecorder as Recorder
+    from pfd_gym.monitors import ReferenceSet
     from pfd_gym.policies import make_processors
 
     policy, _ = smolvla

@@ -7,7 +7,8 @@ from test_wrapper import BlinkEnv, run_episode  # noqa: F401  (a non-manipulatio
 
 from pfd_gym import PFD, PFDMonitorWrapper
 from pfd_gym.evaluation import calibrate_and_evaluate
-from pfd_gym.monitors import ACE, MONITORS, RND, PCAKMeans, Recorder, ReferenceSet, Sampling, make_monitor, score_rollouts
+from pfd_gym.monitors import ACE, MONITORS, RND, PCAKMeans, ReferenceSet, Sampling, make_monitor, score_rollouts
+from pfd_gym.monitors import InputRecorder as Recorder
 
 
 def _noise(policy, batch_size=2, seed=0):

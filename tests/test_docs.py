@@ -25,7 +25,8 @@ def _modules():
 @pytest.fixture(scope="module")
 def globs():
     """What the examples call ``policy``, ``preprocessor``, ``batch`` and ``reference``."""
-    from pfd_gym.monitors import Recorder, ReferenceSet
+    from pfd_gym.monitors import InputRecorder as Recorder
+    from pfd_gym.monitors import ReferenceSet
     from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config
 
     torch.manual_seed(0)

@@ -1,4 +1,4 @@
-"""PFD's and Sampling's ``reduce`` option (issue 13, point 3): what u_t compares, on the tiny SmolVLA."""
+"""PFD's and Sampling's ``reduce`` option (which action dimensions u_t compares, and how scaled), on the tiny SmolVLA."""
 
 import numpy as np
 import pytest
@@ -6,7 +6,8 @@ import torch
 
 from pfd_gym import PFD
 from pfd_gym.calibration import CalibrationRecord, settings_for
-from pfd_gym.monitors import ACE, NotFittedError, Recorder, ReferenceSet, Sampling, make_monitor, score_rollouts
+from pfd_gym.monitors import ACE, NotFittedError, ReferenceSet, Sampling, make_monitor, score_rollouts
+from pfd_gym.monitors import InputRecorder as Recorder
 from pfd_gym.scoring import action_spread, chunk_variance
 
 

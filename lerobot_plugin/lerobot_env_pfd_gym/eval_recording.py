@@ -158,7 +158,7 @@ class EvalRecording:
         values = {f"{p}{k}": np.asarray(info[f"{p}{k}"])[index] for k in ("raw_score", "score", "alarm", "inference")}
         extra: dict[str, Any] = {}
         for name in self.names:
-            # with several monitors (a Recorder ran) the values are placeholders until save_episode
+            # with several monitors (an InputRecorder ran) the values are placeholders until save_episode
             mine = {f"{name}_{k[len(p):]}": (v if self.online else 0) for k, v in values.items()}
             extra.update(C.recorded_frame(mine, name, episode.seed))
         if self.online and bool(values[f"{p}alarm"]) and episode.first_alarm_frame is None:

@@ -8,9 +8,9 @@ from .embedding import RND, EmbeddingMonitor, PCAKMeans
 from .factory import MONITORS, make_monitor, normalizer_stats
 from .pfd import PFD
 from .reference import (
+    InputRecorder,
     RecordedInference,
     RecordedRollout,
-    Recorder,
     ReferenceSet,
     load_rollouts,
     save_rollouts,
@@ -30,13 +30,13 @@ __all__ = [
     "BaselineRelative",
     "DeltaPositions",
     "EmbeddingMonitor",
+    "InputRecorder",
     "Monitor",
     "NotFittedError",
     "PCAKMeans",
     "PendingScore",
     "RecordedInference",
     "RecordedRollout",
-    "Recorder",
     "ReferenceSet",
     "Sampling",
     "WorkerError",
@@ -48,3 +48,13 @@ __all__ = [
     "score_rollouts",
     "weights_fingerprint",
 ]
+
+
+def __getattr__(name: str):
+    if name == "Recorder":  # the former name of InputRecorder, kept for one release
+        import warnings
+
+        warnings.warn("pfd_gym.monitors.Recorder is renamed InputRecorder; the old name is removed in 0.3.0",
+                      DeprecationWarning, stacklevel=2)
+        return InputRecorder
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

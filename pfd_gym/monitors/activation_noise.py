@@ -8,7 +8,7 @@ from torch import nn
 from ..perturb.activation import DEFAULT_SIGMA, draw_row_seeds, noised
 from ..perturb.lowrank import episode_generator
 from ..scoring import POSITION_DIMS
-from .variants import MODES, PerturbedVariants
+from .perturbed_variants import MODES, PerturbedVariants
 
 __all__ = ["MODES", "ActivationNoise"]
 

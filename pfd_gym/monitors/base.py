@@ -275,7 +275,7 @@ class VarianceMonitor(Monitor):
         The spread is the per-dimension variance of the executed chunks over
         every inference and horizon step of the reference set
         (`pfd_gym.scoring.action_spread`): the base policy's chunk on each
-        recorded batch and noise z0, as the `Recorder` computed it, in the
+        recorded batch and noise z0, as the `InputRecorder` computed it, in the
         space the score is computed in.
         """
         if self.reduce != "normalized":

@@ -7,7 +7,7 @@ from torch import nn
 from ..perturb.lowrank import LowRankFactors, episode_generator, perturbed
 from ..perturb.policy_types import known_type
 from ..scoring import POSITION_DIMS
-from .variants import MODES, PerturbedVariants
+from .perturbed_variants import MODES, PerturbedVariants
 
 __all__ = ["MODES", "PFD"]
 

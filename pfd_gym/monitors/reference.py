@@ -1,6 +1,6 @@
 """Recorded rollouts: the policy inputs of every inference, to fit and score monitors offline.
 
-A rollout runs once with the base policy while a :class:`Recorder` keeps each
+A rollout runs once with the base policy while an :class:`InputRecorder` keeps each
 inference's prepared policy batch and its generation noise z0; any monitor
 then scores the very same inputs (``score_rollouts``), as the paper's
 real-robot protocol does.  A :class:`ReferenceSet` of successful
@@ -9,6 +9,7 @@ in-distribution rollouts fits the monitors that need one.
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -111,14 +112,15 @@ def load_rollouts(path: str | Path) -> list[RecordedRollout]:
     ]
 
 
-class Recorder(Monitor):
-    """A pass-through monitor that records each inference's inputs; its score is always 0.
+class InputRecorder(Monitor):
+    """A pass-through monitor that keeps each inference's inputs (batch and noise z0); its score is always 0.
 
-    Use it in place of a monitor (``PFDMonitorWrapper(env, policy, Recorder(policy))``)
-    and collect each finished episode with :meth:`finish`.
+    Use it in place of a monitor (``PFDMonitorWrapper(env, policy, InputRecorder(policy))``)
+    and collect each finished episode with :meth:`finish`; score the kept inputs with any monitor later
+    (:func:`score_rollouts`).  Formerly ``Recorder``.
     """
 
-    name = "record"
+    name = "record"  # its settings' name, part of the benchmark's recording digests: unchanged by the rename
 
     def __init__(self, policy: nn.Module):
         super().__init__(policy)
@@ -165,3 +167,11 @@ def score_rollouts(monitor: Monitor, rollouts: Sequence[RecordedRollout], max_ba
             scores.append(monitor.predict_prepared(batch, noise)[1].detach().float().cpu().numpy())
         out.append(np.concatenate(scores) if scores else np.zeros(0))
     return out
+
+
+def __getattr__(name: str):
+    if name == "Recorder":  # the former name, kept for one release
+        warnings.warn("pfd_gym.monitors.reference.Recorder is renamed InputRecorder; the old name is removed in 0.3.0",
+                      DeprecationWarning, stacklevel=2)
+        return InputRecorder
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

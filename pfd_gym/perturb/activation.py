@@ -1,4 +1,4 @@
-"""Gaussian noise on hidden activations: the second perturbation family (issue 13, point 5; arXiv 2606.20754).
+"""Gaussian noise on hidden activations: the second perturbation family (after arXiv 2606.20754).
 
 For a target module with output h (one row of the batch: N tokens x d
 features), variant k >= 1 computes ``h + sigma * rms(h) * eps`` instead of h,
@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .variants import base_only, forward_hooks, variants_hook
+from .variant_hooks import base_only, forward_hooks, variants_hook
 
 #: the default sigma: noise with 10% of each token's activation RMS (not tuned on data)
 DEFAULT_SIGMA = 0.1

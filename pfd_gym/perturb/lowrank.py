@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .variants import base_only, forward_hooks, variants_hook
+from .variant_hooks import base_only, forward_hooks, variants_hook
 
 
 def episode_generator(seed: int, episode: int) -> torch.Generator:
@@ -107,7 +107,7 @@ def _variants_hook(factors: LowRankFactors, variants: range, batch_dim: int, nam
     """Hook for the variants in ``variants`` riding along the batch axis, variant-major.
 
     Variant 0 gets no path, variant k >= 1 gets factors k-1; the batch axis
-    is checked and split by `pfd_gym.perturb.variants.variants_hook`.
+    is checked and split by `pfd_gym.perturb.variant_hooks.variants_hook`.
     """
 
     def term(x, out, perturbed: range):
