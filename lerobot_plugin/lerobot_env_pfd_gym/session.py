@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from pfd_gym.calibration import CalibrationRecord, settings_for
-from pfd_gym.monitors import Recorder, ReferenceSet, make_monitor, score_rollouts
+from pfd_gym.monitors import InputRecorder, ReferenceSet, make_monitor, score_rollouts
 from pfd_gym.wrapper import PFDMonitorVectorWrapper
 
 from .options import MonitorConfig
@@ -56,7 +56,7 @@ class EpisodeCollector(PFDMonitorVectorWrapper):
 
     def _episode_ended(self, index, summary):
         if index not in self.first:
-            recording = self.monitor.finish(index) if isinstance(self.monitor, Recorder) else None
+            recording = self.monitor.finish(index) if isinstance(self.monitor, InputRecorder) else None
             self.first[index] = {"summary": summary, "recording": recording}
 
     def first_episodes(self) -> list[dict]:
@@ -136,7 +136,7 @@ class MonitorSession:
     # ---- rollouts
     def run_rollout(self, original_rollout, env, policy, seeds=None, **kwargs):
         monitors = self.monitors(policy, kwargs.get("preprocessor"), kwargs.get("postprocessor"))
-        monitor = next(iter(monitors.values())) if self.online else Recorder(policy)
+        monitor = next(iter(monitors.values())) if self.online else InputRecorder(policy)
         wrapped = EpisodeCollector(
             env,
             policy,

@@ -25,7 +25,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ..monitors import RecordedRollout, Recorder, ReferenceSet, load_rollouts, make_monitor, save_rollouts, score_rollouts
+from ..monitors import InputRecorder as Recorder
+from ..monitors import RecordedRollout, ReferenceSet, load_rollouts, make_monitor, save_rollouts, score_rollouts
 from .policies import load_policy
 from .store import _atomic, read_pickle, write_json, write_pickle
 
