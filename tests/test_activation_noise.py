@@ -1,4 +1,4 @@
-"""Activation noise (issue 13, point 5): PFD's protocol with Gaussian noise on the targets' outputs."""
+"""Activation noise (the second perturbation family): PFD's protocol with Gaussian noise on the targets' outputs."""
 
 import numpy as np
 import pytest

@@ -222,7 +222,7 @@ def test_paired_pvalue_for_the_matched_auroc():
     assert metrics.paired_bootstrap_pvalue(fn, informative, null, failed, groups, n_boot=300) < 0.01
 
 
-# ---------------------------------------------------------------- the aggregation option (issue 13, point 4)
+# ---------------------------------------------------------------- the aggregation option (how U_t is taken over the window)
 def _same(a: dict, b: dict) -> None:
     # metrics rows hold NaN where a rate has nothing to count; NaN == NaN here
     assert a.keys() == b.keys()

@@ -54,7 +54,7 @@ def test_running_window_agrees_with_sliding_window():
     assert w.trace == [] and np.isnan(w.max)
 
 
-# ---------------------------------------------------------------- options beyond the paper (issue 13, points 3-4)
+# ---------------------------------------------------------------- options beyond the paper (what u_t reduces, how U_t aggregates)
 def _two_dim_chunks():
     # K=2, B=1, H=2, d=2; variant 1 differs by 2, 4 (h=0) and 0, 2 (h=1): Var_k = 1, 4 / 0, 1
     chunks = np.zeros((2, 1, 2, 2))

@@ -44,7 +44,7 @@ ACT_SETS = {
 
 @pytest.mark.parametrize("fixture, expected", [("smolvla", SMOLVLA_SETS), ("act", ACT_SETS)])
 def test_named_target_sets_select_distinct_non_empty_layers_and_all_is_their_union(fixture, expected, request):
-    """Issue 13 point 2: where to perturb, as named sets of the policy type (pfd-bench's --target-ablation)."""
+    """Where to perturb, as named sets of the policy type (pfd-bench's --target-ablation)."""
     from pfd_gym.perturb import known_type
 
     policy, batch = request.getfixturevalue(fixture)

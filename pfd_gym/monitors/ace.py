@@ -28,9 +28,9 @@ end-effector commands themselves, in the policy's normalised action space
 pfd-gym first turned delta actions into end-effector positions by a running
 sum from the current hand position.  Those positions span the whole working
 area over a reference set while the K samples of one inference end within a
-few millimetres of each other, so a cell of 3% of the working area held all
-K = 5 of them: ACE was exactly 0 on 66.5% of the quick benchmark's
-inferences.  ``integrate=True`` keeps that reading for comparison.
+few millimetres of each other, so one cell held all K of them and ACE was
+mostly exactly 0 (docs/method.md, "Baselines").  ``integrate=True`` keeps
+that reading for comparison.
 """
 
 from __future__ import annotations

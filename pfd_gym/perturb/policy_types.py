@@ -39,7 +39,7 @@ class PolicyType:
     # (glob over module names, batch axis) for layers whose inputs do not put the batch on axis 0;
     # it holds for any target of the policy, preset or not
     layouts: tuple[tuple[str, int], ...] = ()
-    # named target sets beside the preset, for "where to perturb" (issue 13 point 2; pfd-bench's
+    # named target sets beside the preset, for "where to perturb" (`targets="expert"`, ...; pfd-bench's
     # --target-ablation): (name, groups); "preset" is always the preset itself
     target_sets: tuple[tuple[str, tuple[TargetGroup, ...]], ...] = ()
 
@@ -81,7 +81,7 @@ def _with_all(preset: str, skip_first: bool, sets: dict[str, tuple[TargetGroup, 
     return (*sets.items(), ("all", tuple(groups)))
 
 
-#: Where else to perturb (issue 13 point 2), per family: the same kind of layer as the preset (the MLP's
+#: Where else to perturb, per family: the same kind of layer as the preset (the MLP's
 #: output projection, every layer but the first) in the action expert and in the vision encoder; ACT's
 #: decoder (one layer in lerobot's default and in act_mw4, so none is left out); "all": the preset and those.
 _PI_SETS = _with_all(_PI_TARGETS, True, {
