@@ -22,8 +22,8 @@ share a scene:
 - the label-free sigma rule (`pfd_gym.sigma_rule`, ``pfd-choose-sigma``,
   closed-loop rollouts of perturbed variants in distribution): from
   ``SIGMA_RULE_SEED_BASE`` = 5,000,000, 1,000 per task;
-- the hand-over value measurement (`pfd_gym.data.handover_value`,
-  ``pfd-handover-value``): its shifted evaluation episodes from
+- the hand-over value study (the repository's ``experiments/handover_value``,
+  ``python -m experiments.handover_value``): its shifted evaluation episodes from
   ``HANDOVER_EVAL_SEED_BASE`` = 6,000,000 and its in-distribution
   calibration episodes from ``HANDOVER_CALIB_SEED_BASE`` = 7,000,000, 1,000
   per task each.
@@ -52,9 +52,9 @@ BENCH_EVAL_SEED_BASE = 3_000_000
 COLLECT_SEED_BASE = 4_000_000
 #: First seed of the label-free sigma rule's rollouts (pfd-choose-sigma; its ``--first-seed`` default).
 SIGMA_RULE_SEED_BASE = 5_000_000
-#: First seed of pfd-handover-value's shifted evaluation episodes (its ``--first-seed`` default).
+#: First seed of the hand-over value study's shifted evaluation episodes (its ``--first-seed`` default).
 HANDOVER_EVAL_SEED_BASE = 6_000_000
-#: First seed of pfd-handover-value's in-distribution calibration episodes (its ``--calib-first-seed`` default).
+#: First seed of the hand-over value study's in-distribution calibration episodes (its ``--calib-first-seed`` default).
 HANDOVER_CALIB_SEED_BASE = 7_000_000
 
 __all__ = [

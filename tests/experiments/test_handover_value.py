@@ -1,14 +1,24 @@
-"""pfd-handover-value: offline hand-over outcomes by replay, the strategies' budgets, reproducibility (issue 14.6)."""
+"""The hand-over value study (experiments/handover_value): offline hand-over outcomes by replay, the strategies'
+budgets, reproducibility, and the deprecated entry points that still run it."""
 
 import json
+import subprocess
+import sys
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
 from test_collect import OPTIONS, tiny_loaded
 
-from pfd_gym.data import handover_value as hv
 from pfd_gym.data.collect import collect
+
+ROOT = Path(__file__).resolve().parents[2]
+if str(ROOT) not in sys.path:  # the studies import from the repository root, wherever pytest was started
+    sys.path.insert(0, str(ROOT))
+
+import experiments.handover_value as hv  # noqa: E402
+from experiments.handover_value import cli, stages  # noqa: E402
 
 TASK = "drawer-open-v3"
 BASE = 6_000_000
@@ -150,16 +160,17 @@ def test_offline_hand_over_equals_live_when_the_expert_succeeds(loaded, tmp_path
 
 
 def test_calibration_uses_split_conformal_on_the_successes(loaded, tmp_path, monkeypatch):
+    from pfd_gym import seeds
     from pfd_gym.calibration import CalibrationRecord, conformal_threshold, settings_for
 
     rng = np.random.default_rng(1)
 
     def fake(loaded_, options, tasks, n, scene, *, first_seed, shift=None, progress=True, desc=""):
-        assert shift == "none" and first_seed == hv.HANDOVER_CALIB_SEED_BASE
+        assert shift == "none" and first_seed == seeds.HANDOVER_CALIB_SEED_BASE
         return [hv.PolicyEpisode(TASK, 0, first_seed + e, 10, e != 3, 2, [], [], [], [0.1] * 5,
                                  list(rng.random(5))) for e in range(n)]
 
-    monkeypatch.setattr(hv, "run_policy_alone", fake)
+    monkeypatch.setattr(stages, "run_policy_alone", fake)
     cfg = hv.HandoverConfig(policy=loaded.name, tasks=[TASK], calib_episodes_per_task=21, monitor=OPTIONS)
     record, episodes = hv.calibrate(loaded, cfg, SCENE, progress=False)
     u_max = [e.max_score for e in episodes if e.success]
@@ -197,8 +208,8 @@ def test_seeded_runs_reproduce_and_stages_are_reused(loaded, recorded, tmp_path,
     def refuse(*args, **kwargs):
         raise AssertionError("stage not reused")
 
-    monkeypatch.setattr(hv, "run_policy_alone", refuse)
-    monkeypatch.setattr(hv, "outcome_table", refuse)
+    monkeypatch.setattr(stages, "run_policy_alone", refuse)
+    monkeypatch.setattr(stages, "outcome_table", refuse)
     c = hv.measure(_config(), tmp_path / "a", threshold=threshold, loaded=loaded, progress=False, plot=False)
     assert strip(c) == strip(a)
     # another draw seed: other random draws, the same uncertainty strategy
@@ -219,10 +230,43 @@ def test_seed_ranges_are_their_own():
 
 
 def test_cli(tmp_path, capsys):
-    hv.main(["--policy", "tiny-random-smolvla", "--tasks", TASK, "--episodes-per-task", "2", "--max-episode-steps", "8",
+    cli.main(["--policy", "tiny-random-smolvla", "--tasks", TASK, "--episodes-per-task", "2", "--max-episode-steps", "8",
              "--threshold", "0", "--sigma", "0.5", "--num-variants", "3", "--rank", "8", "--draws", "50",
              "--curve-draws", "10", "--out", str(tmp_path / "cli"), "--no-progress"])
     out = capsys.readouterr().out
     assert "| uncertainty (first alarm) | 2 |" in out and "Budget: **2 hand-overs**" in out
     for name in (hv.REPORT_FILE, hv.PLOT_FILE, hv.RESULT_FILE, "episodes.json", "outcomes.json"):
         assert (tmp_path / "cli" / name).exists()
+
+
+def test_the_old_command_warns_and_runs_the_study(capsys):
+    """``pfd-handover-value`` (the shim's main) runs the study's command line, with a DeprecationWarning until 0.3.0."""
+    from pfd_gym.data import handover_value as shim
+
+    with pytest.warns(DeprecationWarning, match="removed in 0.3.0"), pytest.raises(SystemExit) as done:
+        shim.main(["--help"])
+    assert done.value.code == 0
+    out, err = capsys.readouterr()
+    assert out.startswith("usage: pfd-handover-value") and "--episodes-per-task" in out and "--curve-draws" in out
+    assert err.count("\n") == 1 and "experiments/handover_value" in err and "removed in 0.3.0" in err
+    # the old module's names are the study's, with the same warning
+    with pytest.warns(DeprecationWarning, match="experiments.handover_value.measure"):
+        assert shim.measure is hv.measure
+    with pytest.raises(AttributeError):
+        shim.no_such_name
+
+
+def test_the_old_command_without_the_repository_says_where_the_study_lives(monkeypatch, tmp_path):
+    from pfd_gym.data import handover_value as shim
+
+    monkeypatch.setattr(shim, "STUDY", tmp_path / "experiments" / "handover_value")
+    with pytest.warns(DeprecationWarning), pytest.raises(SystemExit, match="experiments/handover_value"):
+        shim.main(["--help"])
+
+
+def test_the_old_module_runs_from_any_directory(tmp_path):
+    """``python -m pfd_gym.data.handover_value`` finds the study beside the package, not in the working directory."""
+    run = subprocess.run([sys.executable, "-m", "pfd_gym.data.handover_value", "--help"], cwd=tmp_path,
+                         capture_output=True, text=True, timeout=300)
+    assert run.returncode == 0, run.stderr
+    assert run.stdout.startswith("usage: pfd-handover-value") and "removed in 0.3.0" in run.stderr
