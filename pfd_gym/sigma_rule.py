@@ -141,9 +141,9 @@ def markdown(rows: list[dict], sigma: float | None, where: str, tolerance: float
 
 
 def plot(rows: list[dict], sigma: float | None, tolerance: float, path: Path, title: str) -> Path:
-    from .bench.figures import _plt, _save
+    from .plotting import pyplot, save_figure
 
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5, 3.2))
     s = [r["sigma"] for r in rows]
     base = rows[0]["base_rate"]
@@ -159,7 +159,7 @@ def plot(rows: list[dict], sigma: float | None, tolerance: float, path: Path, ti
     ax.set_ylabel("success in distribution (%)")
     ax.set_title(title, fontsize=9)
     ax.legend(fontsize=7)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def run(policy: str, suite: str, grid: list[float] | None = None, episodes: int = 80, num_variants: int = 5,
@@ -172,7 +172,7 @@ def run(policy: str, suite: str, grid: list[float] | None = None, episodes: int 
     ``rows`` (:func:`competence_table`), ``sigma``, ``where``, ``markdown``
     and, with ``out``, the paths written there.
     """
-    from .bench.store import write_json
+    from .files import write_json
     from .perturb.policy_types import POLICY_TYPES, known_type
     from .policies.checkpoints import load_reference_policy
     from .policies.evaluate_success import evaluate

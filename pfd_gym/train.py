@@ -1,11 +1,23 @@
-"""``pfd-train`` lives in `pfd_gym.policies.train`; this name is kept for ``python -m pfd_gym.train`` and old imports.
+"""Deprecated: ``pfd-train`` is `pfd_gym.policies.train` (``python -m pfd_gym.policies.train``); this name goes in 0.3.0.
 
-tests/test_train.py imports from here and runs ``-m pfd_gym.train``; once it
-uses `pfd_gym.policies.train`, this module can go.
+Every name of `pfd_gym.policies.train` is still reachable here, with a
+DeprecationWarning when this module is imported.
 """
 
+import warnings
+
+from pfd_gym.policies import train as _train
 from pfd_gym.policies.train import *  # noqa: F403
-from pfd_gym.policies.train import _cut_record, _summarise, main  # noqa: F401
+from pfd_gym.policies.train import main
+
+warnings.warn("pfd_gym.train is deprecated (removed in 0.3.0): use pfd_gym.policies.train "
+              "(python -m pfd_gym.policies.train, or the pfd-train command)", DeprecationWarning, stacklevel=2)
+
+
+def __getattr__(name: str):
+    """Names ``import *`` leaves out (the old re-exports ``_cut_record``, ``_summarise``) from `pfd_gym.policies.train`."""
+    return getattr(_train, name)
+
 
 if __name__ == "__main__":
     main()

@@ -19,8 +19,8 @@ OPTIONS = MonitorOptions(sigma=0.5, num_variants=3, rank=8, seed=0, window=5)
 
 def tiny_loaded(seed: int = 0, **overrides):
     """A tiny random-weight SmolVLA (2 denoising steps, chunks of 4, 2 executed) as a LoadedPolicy."""
-    from pfd_gym.bench.policies import LoadedPolicy
     from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config
+    from pfd_gym.policies.loading import LoadedPolicy
 
     params = dict(chunk_size=4, n_action_steps=N_ACTION_STEPS, num_steps=2)
     params.update(overrides)

@@ -8,9 +8,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 
+from pfd_gym import files
 from pfd_gym.calibration import CalibrationRecord, settings_for
 from pfd_gym.monitors import InputRecorder, ReferenceSet, make_monitor, score_rollouts
 from pfd_gym.wrapper import PFDMonitorVectorWrapper
@@ -233,12 +233,9 @@ def as_float(x) -> float | None:
 
 
 def to_jsonable(value):
-    if isinstance(value, dict):
-        return {k: to_jsonable(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [to_jsonable(v) for v in value]
-    if isinstance(value, float | np.floating):
-        return as_float(float(value))
-    if isinstance(value, np.integer):
-        return int(value)
-    return value
+    """Strict JSON values for the plugin's files: `pfd_gym.files.to_jsonable` with NaN as None.
+
+    (Dict keys become ``str(key)`` there before ``json.dumps`` sees them: the
+    same text for the string and integer keys the plugin writes.)
+    """
+    return files.to_jsonable(value, nan_to_none=True)

@@ -19,7 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from .config import ALL_METHODS, METHOD_LABELS
-from .report import CONTROL_LABELS
+from .tables import CONTROL_LABELS
 from .tables import fmt as _fmt
 from .tables import with_ci as _with_ci
 
@@ -108,9 +108,9 @@ def method_table(runs: list[dict]) -> str:
 
 def plot(runs: list[dict], path: Path) -> Path:
     """Matched AUROC with its 95% interval, per shift, method and policy; each policy's null range shaded in its colour."""
-    from .figures import _plt, _save
+    from ..plotting import pyplot, save_figure
 
-    plt = _plt()
+    plt = pyplot()
     shifts = _shifts(runs)
     methods = [m for m in ALL_METHODS if any(m in r["methods"] for r in runs)]
     fig, axes = plt.subplots(1, len(shifts), figsize=(4.2 * len(shifts), 3.6), sharey=True, squeeze=False)
@@ -135,7 +135,7 @@ def plot(runs: list[dict], path: Path) -> Path:
     axes[0][0].set_ylabel("matched AUROC")
     fig.suptitle("shaded: each policy's null-control 95% range; dotted: 0.5 (no information)", fontsize=9)
     axes[0][0].legend(loc="upper left", fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def markdown(runs: list[dict], method: str = "pfd") -> str:

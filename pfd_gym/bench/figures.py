@@ -6,26 +6,9 @@ from pathlib import Path
 
 import numpy as np
 
+from ..plotting import pyplot, save_figure
 from .config import METHOD_LABELS
 from .report import PAPER
-
-
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
-def _save(fig, path: Path) -> Path:
-    """Lay out, write and close a figure; returns its path."""
-    fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    _plt().close(fig)
-    return path
 
 
 def _frames(root: Path, curve: dict) -> np.ndarray | None:
@@ -43,7 +26,7 @@ def score_curves(results: dict, root: Path, path: Path, frames_per_row: int = 4)
     rows = [(key, c) for key, run in results["policies"].items() for c in run.get("curves", [])]
     if not rows:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig = plt.figure(figsize=(3.2 + 1.5 * frames_per_row, 2.1 * len(rows)), dpi=120)
     grid = fig.add_gridspec(len(rows), 1 + frames_per_row, width_ratios=[2.6] + [1] * frames_per_row)
     for i, (key, c) in enumerate(rows):
@@ -78,14 +61,14 @@ def score_curves(results: dict, root: Path, path: Path, frames_per_row: int = 4)
             alarm = c["first_alarm"] is not None and tt == c["first_alarm"]
             fa.set_title(f"t={tt}" + (" (alarm)" if alarm else ""), fontsize=7, color="C3" if alarm else "black")
             fa.axis("off")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def k_ablation(results: dict, path: Path) -> Path | None:
     runs = [(key, run) for key, run in results["policies"].items() if any(run.get("k_ablation", {}).values())]
     if not runs:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(4.6, 3.2), dpi=120)
     for i, (key, run) in enumerate(runs):
         for j, (method, per_k) in enumerate(run["k_ablation"].items()):
@@ -101,7 +84,7 @@ def k_ablation(results: dict, path: Path) -> Path | None:
     ax.set_xticks(sorted(set(ks) | {int(k) for _, run in runs for per_k in run["k_ablation"].values() for k in per_k}))
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def sigma_sweep(results: dict, path: Path) -> Path | None:
@@ -109,7 +92,7 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
             if run["sigma_selection"].get("sweep") or run.get("sigma_sensitivity")]
     if not runs:
         return None
-    plt = _plt()
+    plt = pyplot()
     fig, ax = plt.subplots(figsize=(5.2, 3.4), dpi=120)
     ticks: set[float] = set()
     for i, (key, run) in enumerate(runs):
@@ -139,7 +122,7 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
     ax.set_title("PFD AUROC against sigma (vertical line: the sigma used)", fontsize=8)
     ax.legend(fontsize=6)
     ax.grid(alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def make_all(results: dict, root: Path, out_dir: Path, prefix: str = "bench_") -> list[Path]:

@@ -25,10 +25,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..files import read_pickle, write_atomic, write_json, write_pickle
 from ..monitors import InputRecorder as Recorder
 from ..monitors import RecordedRollout, ReferenceSet, load_rollouts, make_monitor, save_rollouts, score_rollouts
-from .policies import load_policy
-from .store import _atomic, read_pickle, write_json, write_pickle
+from ..policies.loading import load_policy
 
 
 def init_worker() -> None:
@@ -195,7 +195,7 @@ def record(params: dict, out: Path) -> dict:
                             "steps": steps, "inferences": len(rollout.inferences), **outcome})
     finally:
         wrapper.close()
-    _atomic(out, lambda tmp: save_rollouts(rollouts, tmp))
+    write_atomic(out, lambda tmp: save_rollouts(rollouts, tmp))
     params = {k: v for k, v in params.items() if k != "root"}
     write_json(summary_path(out), {"params": params, "rollouts": summary})
     return {"rollouts": len(rollouts)}

@@ -1,94 +1,12 @@
-"""Policies by name (shipped reference checkpoints, or tiny random-weight ones for tests) and their fingerprints."""
+"""Deprecated: the policy loader is `pfd_gym.policies.loading` (this module goes in 0.3.0)."""
 
 from __future__ import annotations
 
-import hashlib
-from dataclasses import dataclass, field
-from typing import Any
+import warnings
 
-#: random-weight policies (seeded, identical in every process); for tests and smoke runs
-TINY_RANDOM = ("tiny-random-smolvla", "tiny-random-act")
-#: executed actions per chunk of the tiny random policies (as the reference policies: 5 of 10)
-TINY_CHUNK, TINY_N_ACTION_STEPS = 10, 5
+from ..policies.loading import TINY_CHUNK, TINY_N_ACTION_STEPS, TINY_RANDOM, LoadedPolicy, load_policy, policy_fingerprint
 
-_CACHE: dict[str, "LoadedPolicy"] = {}
+__all__ = ["TINY_CHUNK", "TINY_N_ACTION_STEPS", "TINY_RANDOM", "LoadedPolicy", "load_policy", "policy_fingerprint"]
 
-
-@dataclass
-class LoadedPolicy:
-    name: str
-    policy: Any
-    preprocessor: Any
-    postprocessor: Any
-    type: str
-    image_size: int = 64
-    training: dict = field(default_factory=dict)
-
-    @property
-    def stochastic(self) -> bool:
-        from ..perturb.policy_types import adapter_for
-
-        return adapter_for(self.policy).stochastic
-
-
-def _tiny(name: str):
-    import torch
-
-    from ..policies import make_policy_from_config, make_processors, tiny_act_config, tiny_smolvla_config
-
-    make = tiny_smolvla_config if name == "tiny-random-smolvla" else tiny_act_config
-    config = make(chunk_size=TINY_CHUNK, n_action_steps=TINY_N_ACTION_STEPS)
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(0)
-        policy = make_policy_from_config(config)
-    policy.eval()
-    pre, post = make_processors(config)
-    return policy, pre, post, {}
-
-
-def load_policy(name: str) -> LoadedPolicy:
-    """The policy ``name`` (cached per process), in eval mode on the CPU."""
-    if name in _CACHE:
-        return _CACHE[name]
-    from ..perturb.policy_types import policy_type
-
-    if name in TINY_RANDOM:
-        policy, pre, post, training = _tiny(name)
-    else:
-        try:
-            from ..policies.checkpoints import load_reference_policy, training_record
-        except ImportError as exc:  # pragma: no cover - until the checkpoints module lands
-            raise ValueError(f"cannot load reference policy {name!r}: {exc}") from exc
-        try:
-            policy, pre, post = load_reference_policy(name)
-        except ValueError as exc:
-            raise ValueError(f"{exc}; or one of {', '.join(TINY_RANDOM)} (random weights, for tests)") from None
-        training = training_record(name)
-    loaded = LoadedPolicy(
-        name=name,
-        policy=policy,
-        preprocessor=pre,
-        postprocessor=post,
-        type=policy_type(policy) or type(policy).__name__,
-        image_size=int(training.get("image_size") or 64),
-        training=training,
-    )
-    _CACHE[name] = loaded
-    return loaded
-
-
-def policy_fingerprint(name: str) -> str:
-    """What the recordings of a policy depend on besides their own parameters: its weights and versions."""
-    import lerobot
-    import torch
-
-    h = hashlib.sha1(f"{name}|torch {torch.__version__}|lerobot {lerobot.__version__}".encode())
-    if name not in TINY_RANDOM:
-        from ..policies.checkpoints import reference_policy_dir
-
-        root = reference_policy_dir(name)
-        for f in sorted(root.iterdir()):
-            if f.is_file():
-                h.update(f.name.encode())
-                h.update(f.read_bytes())
-    return h.hexdigest()[:12]
+warnings.warn("pfd_gym.bench.policies is deprecated (removed in 0.3.0): import LoadedPolicy, load_policy and "
+              "policy_fingerprint from pfd_gym.policies.loading", DeprecationWarning, stacklevel=2)

@@ -24,9 +24,10 @@ from pathlib import Path
 import numpy as np
 
 from ..baseline import InferenceBaseline, parse_baseline
+from ..files import read_pickle
 from ..scoring import AGGREGATES, check_option
 from .executor import Job
-from .store import digest, read_pickle, safe
+from .store import digest, safe
 
 #: the variant the main rows use (`pfd_gym.bench.config.BASELINE_VARIANTS` puts it first)
 MAIN_VARIANT = "index:log_ratio:running_mean"

@@ -5,10 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from ..files import to_jsonable, write_json
 from .config import BenchConfig
 from .protocol import Bench
-from .report import markdown, to_jsonable
-from .store import write_json
+from .report import markdown
 
 
 def run_benchmark(config: BenchConfig, out: str | Path, workers: int = 1, progress: bool = True,

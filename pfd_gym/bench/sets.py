@@ -22,10 +22,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..calibration import min_calibration_rollouts
+from ..files import read_json
 from .config import BenchConfig, eval_seed, id_seed
 from .executor import Job
 from .jobs import summary_path
-from .store import digest, read_json, safe
+from .store import digest, safe
 
 #: expected in-distribution success rate for sizing the pool's first round
 _FIRST_ROUND_RATE = 0.75

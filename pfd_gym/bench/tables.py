@@ -6,6 +6,9 @@ import math
 
 from .config import METHOD_LABELS
 
+#: the control rows' labels (docs/method.md item 10)
+CONTROL_LABELS = {"length": "*length* (control)", "null": "*null* (control)"}
+
 
 def fmt(value, digits: int = 3) -> str:
     """A number to ``digits`` decimals; ``-`` for None or NaN."""

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pfd_gym.policies.loading import load_policy
 from pfd_gym.seeds import COLLECT_SEED_BASE, SEEDS_PER_TASK
 
 from . import columns as C
@@ -144,14 +145,6 @@ class CollectResult:
     dataset: Any
     episodes: list[CollectedEpisode]
     info: dict = field(default_factory=dict)
-
-
-def load_policy(policy):
-    """A `pfd_gym.bench.policies.LoadedPolicy`: a shipped checkpoint name, a checkpoint directory, or a tiny random one."""
-    from pfd_gym.bench.policies import LoadedPolicy
-    from pfd_gym.bench.policies import load_policy as _load
-
-    return policy if isinstance(policy, LoadedPolicy) else _load(str(policy))
 
 
 def _recording(loaded) -> dict:

@@ -72,7 +72,8 @@ def _rewrite_json(path: Path, fn) -> None:
     path.write_text(json.dumps(data, indent=4))
 
 
-def _point_tokenizer(data: dict, name: str) -> None:
+def point_tokenizer(data: dict, name: str) -> None:
+    """Point every tokenizer step of a processor config (``policy_*processor.json``'s dict) at backbone ``name``."""
     for step in data.get("steps", []):
         cfg = step.get("config") or {}
         if "tokenizer_name" in cfg:
@@ -118,7 +119,7 @@ def export_checkpoint(
         vlm = vlm_reference(config["vlm_model_name"])
         config["vlm_model_name"] = vlm
         for f in dst.glob("policy_*processor.json"):
-            _rewrite_json(f, lambda d: _point_tokenizer(d, vlm))
+            _rewrite_json(f, lambda d: point_tokenizer(d, vlm))
     (dst / "config.json").write_text(json.dumps(config, indent=4))
 
     record = dict(training or {})

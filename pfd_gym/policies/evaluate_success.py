@@ -296,7 +296,7 @@ def main(argv: list[str] | None = None) -> None:
             done = json.loads(path.read_text()).get("results", [])
 
         def on_result(results):
-            from pfd_gym.bench.store import write_json  # atomic: an interrupted write keeps the last file
+            from pfd_gym.files import write_json  # atomic: an interrupted write keeps the last file
 
             write_json(path, {"args": vars(args), "results": results})
 

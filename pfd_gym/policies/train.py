@@ -35,13 +35,14 @@ import argparse
 import datetime as dt
 import json
 import logging
-import os
 import re
 import shlex
 import shutil
 import sys
 import time
 from pathlib import Path
+
+from pfd_gym.files import write_atomic
 
 POLICIES = ("smolvla", "act")
 
@@ -137,9 +138,7 @@ def policy_config(
 
 def _write_json(path: Path, data) -> None:
     """Write `data` as JSON atomically (a killed process leaves the old file or the new one)."""
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=1))
-    os.replace(tmp, path)
+    write_atomic(path, lambda tmp: Path(tmp).write_text(json.dumps(data, indent=1)))
 
 
 def last_checkpoint(output_dir: str | Path) -> Path | None:
@@ -183,7 +182,7 @@ def _repoint_checkpoint_vlm(checkpoint_dir: Path) -> str | None:
     A run's checkpoints store the absolute backbone path of the checkout that
     trained them; a resumed segment may run from another one.
     """
-    from pfd_gym.policies.checkpoints import _point_tokenizer
+    from pfd_gym.policies.checkpoints import point_tokenizer
     from pfd_gym.policies.tiny_vlm import resolve_vlm_dir
 
     pretrained = checkpoint_dir / "pretrained_model"
@@ -198,7 +197,7 @@ def _repoint_checkpoint_vlm(checkpoint_dir: Path) -> str | None:
     for f in pretrained.glob("policy_*processor.json"):
         data = json.loads(f.read_text())
         before = json.dumps(data)
-        _point_tokenizer(data, vlm)
+        point_tokenizer(data, vlm)
         if json.dumps(data) != before:
             _write_json(f, data)
     return vlm
