@@ -119,7 +119,7 @@ def test_every_rollout_is_recorded_once_and_every_monitor_scores_the_same_inputs
     assert len(rollout) == 1 and len(rollout[0].inferences) == member.inferences
     assert rollout[0].inferences[0].batch["observation.image"].dtype == torch.float32
     from pfd_gym.bench.jobs import build_monitor
-    from pfd_gym.bench.policies import load_policy
+    from pfd_gym.policies.loading import load_policy
 
     pfd = build_monitor(load_policy("tiny-random-smolvla"), specs["pfd"])
     again = score_rollouts(pfd, rollout)[0]
@@ -686,8 +686,8 @@ def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_
     assert len(spread) == 4 and all(x > 0 for x in spread) and "action_spread" not in red["position"]["pfd"]
 
     # issue 13 point 2: PFD with the policy type's other target sets; ACT's "decoder" is not SmolVLA's
-    from pfd_gym.bench.policies import load_policy
     from pfd_gym.perturb import resolve_targets
+    from pfd_gym.policies.loading import load_policy
 
     tgt = run["target_ablation"]
     assert list(tgt) == ["preset", "expert", "vision", "all"] and all(set(v) == {"pfd"} for v in tgt.values())
@@ -942,3 +942,16 @@ def test_baseline_relative_results_carry_every_variant_and_the_main_ones_interva
     assert all("skipped" in e for per in rel["over_time"].values() for e in per.values())
     md = (root / "results.md").read_text()
     assert "### The deployment mix" in md and "### Baseline-relative scores" in md and "*oracle shift*" in md
+
+
+def test_sigma_auto_is_the_deprecated_name_of_sweep():
+    from pfd_gym.bench.cli import _sigma
+    from pfd_gym.bench.config import SIGMA_SETTINGS, sigma_setting
+
+    assert BenchConfig().sigma == "sweep" and "auto" not in SIGMA_SETTINGS
+    with pytest.warns(DeprecationWarning, match="removed in 0.3.0"):
+        assert sigma_setting("auto") == "sweep"
+    with pytest.warns(DeprecationWarning):
+        MINI.replace(sigma={"a": "auto"}).validate()
+    # the command line keeps the name it was given (the results record it); the bench reads it as "sweep"
+    assert _sigma("auto") == "auto" and _sigma("a=auto,b=sweep") == {"a": "auto", "b": "sweep"}

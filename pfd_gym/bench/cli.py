@@ -29,7 +29,7 @@ from ..envs import SHIFTS
 from ..perturb.activation import DEFAULT_SIGMA as NOISE_SIGMA
 from ..perturb.policy_types import target_set_names
 from ..scoring import AGGREGATES, REDUCTIONS
-from .config import METHODS, OPTIONAL_METHODS, PRESETS, SIGMA_SETTINGS
+from .config import METHODS, OPTIONAL_METHODS, PRESETS, SIGMA_ALIASES, SIGMA_SETTINGS
 
 DEFAULT_HOME = Path(os.environ.get("PFD_GYM_BENCH", Path.home() / ".cache" / "pfd_gym" / "bench"))
 
@@ -55,10 +55,11 @@ def _strengths(text: str) -> dict[str, float]:
 
 
 def _sigma(text: str):
-    if text in SIGMA_SETTINGS:
+    named = (*SIGMA_SETTINGS, *SIGMA_ALIASES)  # an old name as given: the results record what the command said
+    if text in named:
         return text
     if "=" in text:
-        return {k: (v if v in SIGMA_SETTINGS else float(v)) for k, v in (i.split("=", 1) for i in _csv(text))}
+        return {k: (v if v in named else float(v)) for k, v in (i.split("=", 1) for i in _csv(text))}
     return float(text)
 
 
@@ -109,9 +110,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "at some step), which removes the episode-length confound")
     p.add_argument("--num-variants", type=int, help="K of every method")
     p.add_argument("--alpha", type=float)
-    p.add_argument("--sigma", type=_sigma, help="'rule' (the label-free rule's: --sigma-rule, else the shipped choice, "
-                   "else the preset), 'auto' (the in-distribution sweep), 'preset' (the policy type's), a float, "
-                   "or policy=value,...")
+    p.add_argument("--sigma", type=_sigma, help="'rule' (the label-free rule's, no labels: --sigma-rule, else the "
+                   "shipped choice, else the preset), 'sweep' (the argmax AUROC of --sigma-grid on the "
+                   "in-distribution set, which needs failures there; 'auto' is its deprecated name), 'preset' (the "
+                   "policy type's), a float, or policy=value,...")
     p.add_argument("--sigma-rule", type=_paths, metavar="POLICY=DIR",
                    help="pfd-choose-sigma --out directories (or their sigma_rule.json) whose choice --sigma rule uses")
     p.add_argument("--sigma-grid", type=lambda t: [float(x) for x in _csv(t)], help="sigmas of the sweep, e.g. 0.05,0.1,0.2")
@@ -194,6 +196,10 @@ def run(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     config = config_from_args(args)
+    settings = config.sigma.values() if isinstance(config.sigma, dict) else [config.sigma]
+    for old in sorted({s for s in settings if isinstance(s, str) and s in SIGMA_ALIASES}):
+        print(f"pfd-bench: --sigma {old} is deprecated (removed in 0.3.0): it is --sigma {SIGMA_ALIASES[old]}",
+              file=sys.stderr)
     out = args.out or DEFAULT_HOME / config.name
     command = "pfd-bench " + " ".join(shlex.quote(a) for a in argv)
     from .report import summary_table

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -44,8 +45,21 @@ VARIANCE_METHODS = ("pfd", "sampling", "activation_noise")
 #: the methods that perturb target layers, which ``target_ablation`` applies to
 TARGET_METHODS = ("pfd", "activation_noise")
 LABEL_RULES = ("env", "seed_parity")
-#: the named sigma settings (besides a float): see BenchConfig.sigma
-SIGMA_SETTINGS = ("rule", "auto", "preset")
+#: the named sigma settings (besides a float), three ways to choose PFD's sigma (`pfd_gym.bench.selection`):
+#: ``"rule"`` the label-free rule's (no failures needed), ``"sweep"`` the argmax AUROC of the grid on the
+#: in-distribution set (needs failures there), ``"preset"`` the policy type's
+SIGMA_SETTINGS = ("rule", "sweep", "preset")
+#: old names of the sigma settings, still accepted with a DeprecationWarning (removed in 0.3.0)
+SIGMA_ALIASES = {"auto": "sweep"}
+
+
+def sigma_setting(value):
+    """The setting ``value`` names: ``"auto"`` is ``"sweep"`` (with a DeprecationWarning); anything else as it is."""
+    if isinstance(value, str) and value in SIGMA_ALIASES:
+        warnings.warn(f"sigma={value!r} is deprecated (removed in 0.3.0): it is sigma={SIGMA_ALIASES[value]!r}, "
+                      f"the argmax of the in-distribution sweep", DeprecationWarning, stacklevel=2)
+        return SIGMA_ALIASES[value]
+    return value
 
 
 @dataclass
@@ -107,9 +121,10 @@ class BenchConfig:
     target_ablation: list[str] = field(default_factory=list)  # PFD's targets, e.g. ["preset", "expert", "vision", "all"]
     noise_sigma: float | None = None  # activation noise's sigma (None: its DEFAULT_SIGMA); another scale than PFD's
     alpha: float = 0.05
-    # "rule" (the label-free rule's choice, pfd_gym.sigma_rule: `sigma_rule` or the shipped one, else the preset),
-    # "auto" (argmax of the in-distribution sweep), "preset" (the policy type's), a float, or {policy: ...}
-    sigma: Any = "auto"
+    # "rule" (the label-free rule's choice, pfd_gym.sigma_rule: `sigma_rule` or the shipped one, else the preset;
+    # no labels), "sweep" (argmax AUROC of the grid on the in-distribution set, which needs failures there; "auto"
+    # is its deprecated name), "preset" (the policy type's), a float, or {policy: ...}
+    sigma: Any = "sweep"
     sigma_rule: dict[str, str] = field(default_factory=dict)  # policy -> a pfd-choose-sigma --out (or its json)
     # by policy type, or one for all; None: the policy type's (perturb.policy_types)
     sigma_grid: dict[str, list[float]] | list[float] | None = None
@@ -154,7 +169,7 @@ class BenchConfig:
             raise ValueError(f"at most {SEEDS_PER_TASK} seeds per task and set")
         settings = self.sigma.values() if isinstance(self.sigma, dict) else [self.sigma]
         for value in settings:
-            if isinstance(value, str) and value not in SIGMA_SETTINGS:
+            if isinstance(value, str) and sigma_setting(value) not in SIGMA_SETTINGS:
                 raise ValueError(f"sigma must be a float or one of {', '.join(SIGMA_SETTINGS)}, got {value!r}")
         if any(k < 2 for k in self.k_ablation):
             raise ValueError("every K of the ablation must be >= 2")
@@ -192,7 +207,7 @@ class BenchConfig:
 
     def sigma_for(self, policy: str):
         if isinstance(self.sigma, dict):
-            return self.sigma.get(policy, "auto")
+            return self.sigma.get(policy, "sweep")
         return self.sigma
 
     def grid_for(self, policy_type: str) -> list[float]:
