@@ -120,7 +120,7 @@ class InputRecorder(Monitor):
     (:func:`score_rollouts`).  Formerly ``Recorder``.
     """
 
-    name = "record"  # its settings' name, part of the benchmark's recording digests: unchanged by the rename
+    name = "record"  # the prefix of its info keys and its name in settings: unchanged by the rename
 
     def __init__(self, policy: nn.Module):
         super().__init__(policy)
