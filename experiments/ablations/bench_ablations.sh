@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Issue 13's ablations on the full benchmark's recordings (docs/benchmark.md, "Ablations"): one
+# The ablations of PFD on the full benchmark's recordings (docs/results/aggregation_activation_noise.md): one
 # pfd-bench run per stage, each adding one question to the previous ones in the same --out, so a
 # stage scores only its new shards and the last one's results.md holds every table. Every shard is
 # a file, so the script resumes where it stopped: run it again (e.g. once per working session):

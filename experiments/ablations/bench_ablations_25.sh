@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Issue 13's questions for PFD on the first 25 evaluation seeds per task and shift (docs/benchmark.md,
-# "Issue 13 on 25 seeds"): the full configuration's sets (same pool, reference and calibration rollouts,
+# The ablations of PFD on the first 25 evaluation seeds per task and shift
+# (docs/results/ablations_25.md): the full configuration's sets (same pool, reference and calibration rollouts,
 # seeds and strengths) with a quarter of its evaluation rollouts and PFD only, so that recording and
 # every stage fit in one working session on 2 cores. Stage 0 records and scores the sigma sensitivity
 # (the main tables at the rule's sigma, --sigma rule); each later stage adds one question to the ones
@@ -27,11 +27,11 @@ background_start "$OUT.lock" "$OUT.log"
 
 base=(--full --methods pfd --eval-per-task 25 --sigma-sensitivity --sigma-grid "$GRID")
 stage_args=(
-    ""                                                      # 0: the sigma sensitivity (question 1)
+    ""                                                      # 0: the sigma sensitivity
     "--sigma-sweep smolvla_mw4,act_mw4"                     # 1: the paper's rule's sweep, time-budget labels
-    "--k-ablation 2,3,4,5,6,7,8"                            # 2: K (question 7)
-    "--target-ablation preset,expert,vision,decoder,all"    # 3: where to perturb (question 2)
-    "--reduce-ablation mean,normalized,position --aggregate-ablation padded_mean,mean,max"  # 4: questions 3-4
+    "--k-ablation 2,3,4,5,6,7,8"                            # 2: K
+    "--target-ablation preset,expert,vision,decoder,all"    # 3: where to perturb
+    "--reduce-ablation mean,normalized,position --aggregate-ablation padded_mean,mean,max"  # 4: reductions and aggregations
 )
 args=()
 for stage in 0 1 2 3 4; do

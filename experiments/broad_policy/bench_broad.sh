@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# Issue 16's measurements of the broad policy smolvla_mw10 (docs/policies.md, "The broad policy";
-# docs/benchmark.md, "Does the signal depend on the policy?"), cheapest answer first, each stage
+# The measurements of the broad policy smolvla_mw10 (docs/policies.md, "The broad policy";
+# docs/results/broad_policy.md), cheapest answer first, each stage
 # resumable (pfd-bench reuses its shards, pfd-eval-success resumes from its --json): run it again
 # until it has finished (e.g. once per working session):
 #
@@ -13,7 +13,7 @@
 # 3. the same benchmark with Sampling and ACE added (reuses stage 1's recordings and scores);
 # 4. all 100 evaluation seeds per task, every method (smolvla_mw4's set sizes);
 # 5. pfd-choose-sigma on it (docs/sigma.md), as for smolvla_mw4.
-# Measured on the 2 cores with nothing beside it (docs/benchmark.md): stage 1 took 1 h 26 min.
+# Measured on the 2 cores with nothing beside it (docs/results/broad_policy.md): stage 1 took 1 h 26 min.
 # Runs at the lowest priority (nice 19, also its session's autogroup). Log: $OUT/bench_broad.log.
 # Settings (environment variables): OUT, BENCH_OUT, WORKERS, STAGES (e.g. "2 3").
 set -euo pipefail
@@ -34,7 +34,7 @@ run() {
     [ "$rc" -eq 0 ] || exit "$rc"
 }
 
-# sigma 0.1: the SmolVLA preset when these stages were measured (docs/benchmark.md); the preset is now 0.2
+# sigma 0.1: the SmolVLA preset when these stages were measured (docs/results/broad_policy.md); the preset is now 0.2
 BENCH=("$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --sigma 0.1 --out "$BENCH_OUT" --workers "$WORKERS")
 case " $STAGES " in *" 1 "*)
     run "${BENCH[@]}" --eval-per-task 50 --methods pfd,pca_kmeans,rnd
