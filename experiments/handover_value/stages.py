@@ -17,7 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from pfd_gym.data.collect import MonitorOptions, load_policy
+from pfd_gym.data.collect import MonitorOptions
+from pfd_gym.policies.loading import load_policy
 from pfd_gym.seeds import HANDOVER_CALIB_SEED_BASE, HANDOVER_EVAL_SEED_BASE
 
 from .replay import HandoverOutcome, PolicyEpisode, Scene, outcome_table, run_policy_alone

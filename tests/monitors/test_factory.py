@@ -9,11 +9,11 @@ from lerobot_env_pfd_gym.session import MonitorSession
 
 from pfd_gym import CalibrationRecord
 from pfd_gym.bench.jobs import build_monitor as bench_monitor
-from pfd_gym.bench.policies import load_policy
 from pfd_gym.calibration import settings_for
 from pfd_gym.envs import METAWORLD_ACTION_SCALE
 from pfd_gym.monitors import MONITORS, ReferenceSet, make_monitor, score_rollouts
 from pfd_gym.monitors import InputRecorder as Recorder
+from pfd_gym.policies.loading import load_policy
 from pfd_gym.wrapper.tap import build_monitor as wrapper_monitor
 
 K, SIGMA, RND_EPOCHS = 3, 0.1, 20

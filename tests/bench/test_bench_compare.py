@@ -6,7 +6,7 @@ import pytest
 
 from pfd_gym.bench import compare
 
-FULL = Path(__file__).resolve().parents[1] / "docs" / "bench" / "full_results.json"
+FULL = Path(__file__).resolve().parents[2] / "docs" / "bench" / "full_results.json"
 
 
 def _row(table: str, *starts: str) -> list[str]:

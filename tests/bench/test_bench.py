@@ -615,7 +615,7 @@ def test_worker_processes_exit_when_the_benchmark_process_main_thread_is_gone(tm
 
 
 def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_tables(mini, tmp_path):
-    """Issue 13, points 3-4: a config that adds the ablations to a finished run records nothing again."""
+    """A config that adds the ablations to a finished run records nothing again."""
     from pfd_gym.evaluation import calibrate_and_evaluate
 
     config, root, results = mini
@@ -685,7 +685,7 @@ def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_
     spread = red["normalized"]["pfd"]["action_spread"]
     assert len(spread) == 4 and all(x > 0 for x in spread) and "action_spread" not in red["position"]["pfd"]
 
-    # issue 13 point 2: PFD with the policy type's other target sets; ACT's "decoder" is not SmolVLA's
+    # the target ablation: PFD with the policy type's other target sets; ACT's "decoder" is not SmolVLA's
     from pfd_gym.perturb import resolve_targets
     from pfd_gym.policies.loading import load_policy
 
@@ -755,7 +755,7 @@ def test_the_default_configuration_keeps_its_results_keys_and_methods(mini):
 
 
 def test_activation_noise_is_scored_beside_pfd_on_the_same_recordings_reproducibly(mini, tmp_path):
-    """Issue 13 point 5 in pfd-bench: --methods ...,activation_noise, with its sigma and the target ablation."""
+    """The second perturbation family in pfd-bench: --methods ...,activation_noise, with its sigma and the target ablation."""
     from pfd_gym.bench.report import markdown
 
     config, root, results = mini
