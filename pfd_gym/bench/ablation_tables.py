@@ -16,7 +16,7 @@ from .tables import CONTROL_LABELS, fmt, with_ci
 
 
 def k_table(run: dict) -> str | None:
-    """Issue 13 point 7: PFD and Sampling against K (length-controlled, same sigma and recordings)."""
+    """The K ablation: PFD and Sampling against K (length-controlled, same sigma and recordings)."""
     ks = run.get("k_ablation") or {}
     if not any(ks.values()):
         return None
@@ -101,7 +101,7 @@ def layer_summary(names: list[str]) -> str:
 
 
 def target_table(run: dict, methods: list[str]) -> str | None:
-    """Issue 13 point 2: PFD (and activation noise) with each named target set, same sigma and recordings."""
+    """The target ablation: PFD (and activation noise) with each named target set, same sigma and recordings."""
     ablation = run.get("target_ablation")
     if not ablation:
         return None
@@ -113,7 +113,7 @@ def target_table(run: dict, methods: list[str]) -> str | None:
 
 
 def reduce_table(run: dict, methods: list[str]) -> str | None:
-    """Issue 13 point 3: the variance-based methods with each reduction of their K chunks' variance."""
+    """The reduction ablation: the variance-based methods with each reduction of their K chunks' variance."""
     ablation = run.get("reduce_ablation")
     if not ablation:
         return None
@@ -129,7 +129,7 @@ def reduce_table(run: dict, methods: list[str]) -> str | None:
 
 
 def aggregate_table(run: dict, methods: list[str]) -> str | None:
-    """Issue 13 point 4: every method and both controls under each aggregation of u_t over the window."""
+    """The aggregation ablation: every method and both controls under each aggregation of u_t over the window."""
     ablation = run.get("aggregate_ablation")
     if not ablation:
         return None
@@ -141,7 +141,7 @@ def aggregate_table(run: dict, methods: list[str]) -> str | None:
 
 
 def family_table(run: dict) -> str | None:
-    """Issue 13 point 5: the two perturbation families on the same rollouts, with p(PFD > activation noise)."""
+    """The perturbation families: the two perturbation families on the same rollouts, with p(PFD > activation noise)."""
     if "activation_noise" not in run["methods"]:
         return None
     beats = run.get("pfd_beats", {}).get("activation_noise", {})

@@ -37,7 +37,7 @@ class Ablations:
 
     def k_ablation(self, run: PolicyRun, main: dict[str, dict], sigma: float, methods: list[str],
                    shifts: list[str]) -> dict[str, dict]:
-        """Issue 13 point 7: PFD and Sampling with K of ``config.k_ablation``, same sigma and recordings.
+        """The K ablation: PFD and Sampling with K of ``config.k_ablation``, same sigma and recordings.
 
         ``{method: {str(K): entry}}``, each entry as :meth:`rescore`'s (length-controlled
         metrics with intervals, ``pvalue_vs_main`` against the main table's K).

@@ -4,7 +4,7 @@
     pfd-bench --full --workers 2   # docs/benchmark.md: both policies at the paper's set sizes
     pfd-bench --full --backend ray --ray-address auto --out /shared/bench   # the same on a Ray cluster
     pfd-bench --full --out ~/.cache/pfd_gym/bench/full --target-ablation preset,expert,vision,decoder,all \\
-        --methods pfd,sampling,ace,pca_kmeans,rnd,activation_noise   # + issue 13's targets and families, same recordings
+        --methods pfd,sampling,ace,pca_kmeans,rnd,activation_noise   # + target sets and families, same recordings
     pfd-bench --policies tiny-random-smolvla --tasks drawer-open-v3 --label-rule seed_parity \\
         --ref-per-task 2 --cal-per-task 19 --eval-per-task 2 --max-episode-steps 20   # protocol smoke test
 

@@ -1,9 +1,9 @@
 """Policy against policy: the length-controlled metrics of several benchmark runs side by side.
 
-Issue 16 asks whether PFD's matched AUROC grows with the policy's size and
-breadth.  Each run's ``results.json`` (written by ``pfd-bench``) holds, per
-policy, the matched AUROC of every method with its bootstrap interval and the
-*null* control's range; this module puts them in one table per question,
+Does PFD's matched AUROC grow with the policy's size and breadth?  Each run's
+``results.json`` (written by ``pfd-bench``) holds, per policy, the matched
+AUROC of every method with its bootstrap interval and the *null* control's
+range; this module puts them in one table per question,
 beside what each policy is (parameters, tasks and demonstrations, from the
 checkpoint's ``training.json``).  Nothing is recomputed: two runs on
 different rollouts are compared by their intervals, not by a paired test.

@@ -35,7 +35,7 @@ SHIFTED = tuple(s for s in SHIFTS if s != "none")
 #: the default methods (the main tables); every method a config may name is ``ALL_METHODS``
 METHODS = ("pfd", "sampling", "ace", "pca_kmeans", "rnd")
 #: methods scored only when named (``--methods pfd,activation_noise,...``): activation noise, the second
-#: perturbation family of issue 13 point 5 (`pfd_gym.monitors.ActivationNoise`)
+#: second perturbation family (`pfd_gym.monitors.ActivationNoise`)
 OPTIONAL_METHODS = ("activation_noise",)
 ALL_METHODS = METHODS + OPTIONAL_METHODS
 METHOD_LABELS = {"pfd": "PFD", "sampling": "Sampling", "ace": "ACE", "pca_kmeans": "PCA-KMeans", "rnd": "RND",
