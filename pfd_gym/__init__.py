@@ -4,6 +4,6 @@ from .calibration import CalibrationRecord, conformal_threshold
 from .monitors import PFD, Monitor
 from .wrapper import PFDMonitorVectorWrapper, PFDMonitorWrapper
 
-__version__ = "0.1.0"
+__version__ = "0.2.0"
 
 __all__ = ["PFD", "CalibrationRecord", "Monitor", "PFDMonitorVectorWrapper", "PFDMonitorWrapper", "conformal_threshold"]
