@@ -1,4 +1,4 @@
-"""The docstring examples run as doctests on the tiny SmolVLA, and none is skipped."""
+"""The docstring examples run as doctests on the tiny SmolVLA, and the README's examples run as written."""
 
 import doctest
 import importlib
@@ -78,3 +78,70 @@ def test_the_readme_wrapper_example_runs(tmp_path, monkeypatch):
     namespace: dict = {}
     exec(compile(blocks[0], "README.md", "exec"), namespace)
     assert namespace["info"]["pfd_episode"]["max_score"] > 0
+
+
+def _readme_lerobot_commands() -> dict[str, list[str]]:
+    """The README's `lerobot-eval` and `lerobot-rollout` commands, as argument lists."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    blocks = [b for b in re.findall(r"```bash\n(.*?)```", readme, flags=re.S) if "lerobot-eval " in b]
+    assert len(blocks) == 1, "the README has one bash block with the lerobot commands"
+    lines = blocks[0].replace("\\\n", " ").splitlines()
+    commands = {}
+    for line in lines:
+        args = shlex.split(line)
+        if args and args[0] in ("lerobot-eval", "lerobot-rollout"):
+            commands[args[0]] = args
+    assert set(commands) == {"lerobot-eval", "lerobot-rollout"}
+    return commands
+
+
+def _shortened(args: list[str], values: dict[str, str], drop: tuple[str, ...] = ()) -> list[str]:
+    """``args`` with the given ``--key=value`` options replaced (or added) and ``drop`` removed."""
+    out = [a for a in args if a.split("=", 1)[0] not in values and a.split("=", 1)[0] not in drop]
+    return out + [f"{k}={v}" for k, v in values.items()]
+
+
+@pytest.mark.slow
+def test_the_readme_lerobot_commands_run_from_the_repository_root(tmp_path):
+    """The README's two lerobot commands, every flag as printed, with shorter episodes and outputs in tmp_path.
+
+    The README's `lerobot-eval` reads the calibration record its text tells how to make first; here a
+    fixed threshold stands in for it, so the command runs on its own.
+    """
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    bin_dir = Path(sys.executable).parent
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(tmp_path / "hf_lerobot"),
+               PATH=f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}")
+    commands = _readme_lerobot_commands()
+
+    evaluate = _shortened(commands["lerobot-eval"], {
+        "--eval.n_episodes": "1", "--eval.batch_size": "1", "--env.episode_length": "6",
+        "--output_dir": str(tmp_path / "eval"), "--monitor.threshold": "0.01"}, drop=("--monitor.calibration",))
+    proc = subprocess.run(evaluate, cwd=root, capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    section = info["monitor"]["overall"]["pfd"]
+    assert section["num_failures"] + section["num_successes"] == 4  # mw4: one episode per task
+
+    rollout = _shortened(commands["lerobot-rollout"], {
+        "--dataset.num_episodes": "1", "--robot.episode_length": "6", "--dataset.root": str(tmp_path / "rollout"),
+        "--robot.calibration_dir": str(tmp_path / "calibration")})
+    proc = subprocess.run(rollout, cwd=root, capture_output=True, text=True, env=env, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    from lerobot.datasets import LeRobotDataset
+
+    ds = LeRobotDataset("local/rollout_mw", root=tmp_path / "rollout")
+    assert ds.num_episodes == 1 and ds.num_frames == 6
+    from pfd_gym.data import columns
+
+    assert set(columns.monitor_features("pfd")) <= set(ds.features), sorted(ds.features)
