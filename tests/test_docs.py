@@ -65,13 +65,18 @@ def test_docstring_examples_run(name, globs):
     assert result.failed == 0, f"{result.failed} of {result.attempted} examples failed in {name}"
 
 
-def test_the_readme_wrapper_example_runs(tmp_path, monkeypatch):
-    """The README's Python block, as a newcomer would paste it (from any directory)."""
+def _readme_blocks(language: str) -> list[str]:
+    """The README's fenced code blocks in ``language``."""
     import re
     from pathlib import Path
 
     readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    blocks = re.findall(r"```python\n(.*?)```", readme, flags=re.S)
+    return re.findall(rf"```{language}\n(.*?)```", readme, flags=re.S)
+
+
+def test_the_readme_wrapper_example_runs(tmp_path, monkeypatch):
+    """The README's Python block, as a newcomer would paste it (from any directory)."""
+    blocks = _readme_blocks("python")
     assert len(blocks) == 1 and "PFDMonitorWrapper" in blocks[0]
     monkeypatch.chdir(tmp_path)
     torch.manual_seed(0)
@@ -82,12 +87,9 @@ def test_the_readme_wrapper_example_runs(tmp_path, monkeypatch):
 
 def _readme_lerobot_commands() -> dict[str, list[str]]:
     """The README's `lerobot-eval` and `lerobot-rollout` commands, as argument lists."""
-    import re
     import shlex
-    from pathlib import Path
 
-    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
-    blocks = [b for b in re.findall(r"```bash\n(.*?)```", readme, flags=re.S) if "lerobot-eval " in b]
+    blocks = [b for b in _readme_blocks("bash") if "lerobot-eval " in b]
     assert len(blocks) == 1, "the README has one bash block with the lerobot commands"
     lines = blocks[0].replace("\\\n", " ").splitlines()
     commands = {}

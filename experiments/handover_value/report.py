@@ -100,11 +100,9 @@ def report(result: dict[str, Any]) -> str:
 
 def plot_curves(result: dict[str, Any], path: str | Path) -> Path:
     """Failures avoided and expert frames against the number of hand-overs."""
-    import matplotlib
+    from pfd_gym.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     curves = result["curves"]
     fig, axes = plt.subplots(1, 2, figsize=(11, 4.2))
     for ax, key, label in ((axes[0], "failures_avoided", "failures avoided"), (axes[1], "expert_frames", "expert frames")):
@@ -127,8 +125,4 @@ def plot_curves(result: dict[str, Any], path: str | Path) -> Path:
     cfg = result["config"]
     fig.suptitle(f"{cfg['policy']}, shift {cfg['shift']}: {result['episodes']} episodes, "
                  f"{result['policy_alone']['failures']} failures of the policy alone", fontsize=10)
-    fig.tight_layout()
-    path = Path(path)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, path, dpi=120)

@@ -106,7 +106,7 @@ def measure(
     out = Path(out).expanduser()
     out.mkdir(parents=True, exist_ok=True)
     loaded = load_policy(cfg.policy if loaded is None else loaded)
-    recording = (loaded.training.get("dataset") or {}).get("recording") or {}  # the training data's image settings
+    recording = loaded.recording  # the training data's image settings
     scene = Scene(
         shift=cfg.shift,
         strength=cfg.strength,

@@ -117,11 +117,9 @@ def _policy_description(session: MonitorSession) -> dict:
 
 def plot(traces: dict, path: Path) -> None:
     """U_t of every episode against the threshold, failures in red, the first crossing marked."""
-    import matplotlib
+    from pfd_gym.plotting import pyplot, save_figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    plt = pyplot()
     names = list(traces["thresholds"])
     fig, axes = plt.subplots(1, len(names), figsize=(5 * len(names), 3.5), squeeze=False)
     for ax, name in zip(axes[0], names):
@@ -140,6 +138,4 @@ def plot(traces: dict, path: Path) -> None:
         ax.set_title(f"{name}: U_t (green success, red failure, x first alarm)", fontsize=9)
         ax.set_xlabel("inference t")
         ax.set_ylabel("U_t")
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    save_figure(fig, path, dpi=100)

@@ -1,7 +1,7 @@
 """The three kinds of shard work, each a plain function of its parameters that writes one file.
 
 - ``record``: run a block of seeds of one (policy, task, shift) with the base
-  policy while a `Recorder` keeps every inference's inputs and noise;
+  policy while an `InputRecorder` keeps every inference's inputs and noise;
 - ``fit``: fit one monitor (ACE, PCA-KMeans, RND) on the reference set and
   keep its learned state;
 - ``score``: score the recorded inferences of one recording shard with one
@@ -26,8 +26,7 @@ import numpy as np
 import torch
 
 from ..files import read_pickle, write_atomic, write_json, write_pickle
-from ..monitors import InputRecorder as Recorder
-from ..monitors import RecordedRollout, ReferenceSet, load_rollouts, make_monitor, save_rollouts, score_rollouts
+from ..monitors import InputRecorder, RecordedRollout, ReferenceSet, load_rollouts, make_monitor, save_rollouts, score_rollouts
 from ..policies.loading import load_policy
 
 
@@ -117,7 +116,7 @@ def make_env(params: dict, render_every: int = 1):
     )
 
 
-def run_episode(wrapper, loaded, recorder: Recorder, seed: int, frames: list | None = None,
+def run_episode(wrapper, loaded, recorder: InputRecorder, seed: int, frames: list | None = None,
                 successes: list | None = None):
     """One closed-loop episode under the recorder; (env success, steps, last info).
 
@@ -162,7 +161,7 @@ def record(params: dict, out: Path) -> dict:
     loaded = load_policy(params["policy"])
     # the policy reads the camera once per n_action_steps steps: render only those frames
     env = make_env(params, render_every=int(getattr(loaded.policy.config, "n_action_steps", 1) or 1))
-    recorder = Recorder(loaded.policy)
+    recorder = InputRecorder(loaded.policy)
     wrapper = PFDMonitorWrapper(env, loaded.policy, recorder, threshold=math.inf)
     rollouts, summary = [], []
     try:

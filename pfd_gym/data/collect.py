@@ -147,10 +147,6 @@ class CollectResult:
     info: dict = field(default_factory=dict)
 
 
-def _recording(loaded) -> dict:
-    return (loaded.training.get("dataset") or {}).get("recording") or {}
-
-
 def expert_handover(task: str) -> Callable[[dict], np.ndarray]:
     """The env's scripted Meta-World expert as a hand-over callback: ``info -> action``."""
     from pfd_gym.envs import make_expert
@@ -315,7 +311,7 @@ def collect(
         raise ValueError("terminate_on_alarm and handover need a threshold (a calibration record or a float)")
     loaded = load_policy(policy)
     options = monitor or MonitorOptions()
-    recording = _recording(loaded)
+    recording = loaded.recording
     image_size = int(image_size or loaded.image_size or 64)
     camera = camera or recording.get("camera", "oblique")
     image_feature = loaded.policy.config.input_features.get(IMAGE_KEY)

@@ -31,6 +31,11 @@ class LoadedPolicy:
     training: dict = field(default_factory=dict)
 
     @property
+    def recording(self) -> dict:
+        """How the training data was recorded (camera, image size; ``training.json``'s ``dataset.recording``), or {}."""
+        return (self.training.get("dataset") or {}).get("recording") or {}
+
+    @property
     def stochastic(self) -> bool:
         from ..perturb.policy_types import adapter_for
 
