@@ -43,6 +43,7 @@ from pfd_gym.seeds import COLLECT_SEED_BASE, SEEDS_PER_TASK
 
 from . import columns as C
 from .record import ACTION_KEY, FPS, IMAGE_KEY, STATE_KEY, dataset_features
+from .video import video_backend
 
 #: File next to lerobot's meta/ files that says how a collected dataset was made (and the live traces).
 COLLECT_INFO = "meta/pfd_gym_collect.json"
@@ -67,8 +68,8 @@ def inference_noise(monitor, episode_seed: int, inference: int) -> torch.Tensor 
     if shape is None:
         return None
     entropy = np.random.SeedSequence([NOISE_STREAM, int(episode_seed) & 0xFFFFFFFF, int(inference)])
-    generator = torch.Generator().manual_seed(int(entropy.generate_state(1, dtype=np.uint64)[0] >> 1))
-    noise = torch.randn(shape, generator=generator)
+    generator = torch.Generator(device="cpu").manual_seed(int(entropy.generate_state(1, dtype=np.uint64)[0] >> 1))
+    noise = torch.randn(shape, generator=generator, device="cpu")
     device = next(monitor.policy.parameters()).device
     return noise.to(device)
 
@@ -335,6 +336,7 @@ def collect(
         root=root,
         robot_type="sawyer",
         use_videos=use_videos,
+        video_backend=video_backend(),
         **(video_encoder(video_quality) if use_videos else {}),
     )
     episodes: list[CollectedEpisode] = []

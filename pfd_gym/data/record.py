@@ -38,6 +38,8 @@ import numpy as np
 
 from pfd_gym.seeds import DEMO_SEED_BASE, DEMO_SEEDS_PER_TASK
 
+from .video import video_backend
+
 #: Frames per second stored in the dataset (Meta-World's control rate is 80 Hz).
 FPS = 80
 #: Where datasets go when no --root is given.
@@ -155,6 +157,7 @@ def record_demonstrations(
         root=root,
         robot_type="sawyer",
         use_videos=use_videos,
+        video_backend=video_backend(),
         **extra,
     )
     record: dict = {

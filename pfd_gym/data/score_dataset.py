@@ -71,10 +71,12 @@ from .score_outputs import (
 def open_dataset(root: str | Path, repo_id: str | None = None):
     from lerobot.datasets import LeRobotDataset
 
+    from .video import video_backend
+
     root = Path(root).expanduser()
     if not (root / "meta" / "info.json").is_file():
         raise FileNotFoundError(f"{root} is not a LeRobotDataset (no meta/info.json)")
-    return LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+    return LeRobotDataset(repo_id or f"local/{root.name}", root=root, video_backend=video_backend())
 
 
 #: what ``lerobot-eval --eval.recording=true`` stores for pfd-gym's ``metaworld_shift`` env (the env

@@ -67,7 +67,7 @@ class Sampling(VarianceMonitor):
         rows = []
         for b in range(B):
             g = self._generators[b if per_entry else 0]
-            rows.append(torch.randn((self.num_samples - 1, *z0.shape[1:]), generator=g))
+            rows.append(torch.randn((self.num_samples - 1, *z0.shape[1:]), generator=g, device="cpu"))
         return torch.stack(rows, dim=1).to(device=z0.device, dtype=z0.dtype)
 
     def sample_chunks(self, batch: dict, noise: torch.Tensor | None = None) -> torch.Tensor:

@@ -28,7 +28,7 @@ from .variant_hooks import base_only, forward_hooks, variants_hook
 def episode_generator(seed: int, episode: int) -> torch.Generator:
     """A CPU generator for one episode's factors; independent streams per (seed, episode)."""
     entropy = np.random.SeedSequence([int(seed) & 0xFFFFFFFF, int(episode) & 0xFFFFFFFF])
-    return torch.Generator().manual_seed(int(entropy.generate_state(1, dtype=np.uint64)[0] >> 1))
+    return torch.Generator(device="cpu").manual_seed(int(entropy.generate_state(1, dtype=np.uint64)[0] >> 1))
 
 
 def sample_factors(
@@ -37,9 +37,10 @@ def sample_factors(
     """One episode's (A, B) for one layer: A (K-1, d_out, r) scaled by sigma/sqrt(d_in), B (K-1, d_in, r)."""
     d_out, d_in = layer.weight.shape
     r = min(rank, d_out, d_in)
-    # Drawn on the CPU in float32 so that factors do not depend on the device.
-    A = torch.randn(num_perturbed, d_out, r, generator=generator) * (sigma / math.sqrt(d_in))
-    B = torch.randn(num_perturbed, d_in, r, generator=generator)
+    # Drawn on the CPU in float32 so that factors do not depend on the device (nor on a default device
+    # set by torch.set_default_device), then moved to the layer's.
+    A = torch.randn(num_perturbed, d_out, r, generator=generator, device="cpu") * (sigma / math.sqrt(d_in))
+    B = torch.randn(num_perturbed, d_in, r, generator=generator, device="cpu")
     w = layer.weight
     return A.to(device=w.device, dtype=w.dtype), B.to(device=w.device, dtype=w.dtype)
 

@@ -279,6 +279,7 @@ def train_policy(
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.datasets import LeRobotDatasetMetadata
 
+    from pfd_gym.data.video import video_backend
     from pfd_gym.policies.tiny_vlm import vlm_reference
 
     torch.set_num_threads(threads)
@@ -328,7 +329,7 @@ def train_policy(
         image_size = int(meta.features["observation.image"]["shape"][0])
         cfg_policy = policy_config(policy, image_size=image_size, lr=lr, vlm=vlm, **(policy_overrides or {}))
         cfg = TrainPipelineConfig(
-            dataset=DatasetConfig(repo_id=meta.repo_id, root=str(dataset_root)),
+            dataset=DatasetConfig(repo_id=meta.repo_id, root=str(dataset_root), video_backend=video_backend()),
             policy=cfg_policy,
             output_dir=output_dir,
             job_name=f"pfd_gym_{policy}_{dataset_root.name}",
