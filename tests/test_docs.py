@@ -108,8 +108,8 @@ def _shortened(args: list[str], values: dict[str, str], drop: tuple[str, ...] = 
 
 
 @pytest.mark.slow
-def test_the_readme_lerobot_commands_run_from_the_repository_root(tmp_path):
-    """The README's two lerobot commands, every flag as printed, with shorter episodes and outputs in tmp_path.
+def test_the_readme_lerobot_commands_run_from_a_directory_outside_the_repository(tmp_path):
+    """The README's two lerobot commands, every flag as printed, with shorter episodes, run in tmp_path.
 
     The README's `lerobot-eval` reads the calibration record its text tells how to make first; here a
     fixed threshold stands in for it, so the command runs on its own.
@@ -120,7 +120,6 @@ def test_the_readme_lerobot_commands_run_from_the_repository_root(tmp_path):
     import sys
     from pathlib import Path
 
-    root = Path(__file__).resolve().parents[1]
     bin_dir = Path(sys.executable).parent
     env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(tmp_path / "hf_lerobot"),
                PATH=f"{bin_dir}{os.pathsep}{os.environ.get('PATH', '')}")
@@ -129,7 +128,7 @@ def test_the_readme_lerobot_commands_run_from_the_repository_root(tmp_path):
     evaluate = _shortened(commands["lerobot-eval"], {
         "--eval.n_episodes": "1", "--eval.batch_size": "1", "--env.episode_length": "6",
         "--output_dir": str(tmp_path / "eval"), "--monitor.threshold": "0.01"}, drop=("--monitor.calibration",))
-    proc = subprocess.run(evaluate, cwd=root, capture_output=True, text=True, env=env, timeout=900)
+    proc = subprocess.run(evaluate, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
     section = info["monitor"]["overall"]["pfd"]
@@ -138,7 +137,7 @@ def test_the_readme_lerobot_commands_run_from_the_repository_root(tmp_path):
     rollout = _shortened(commands["lerobot-rollout"], {
         "--dataset.num_episodes": "1", "--robot.episode_length": "6", "--dataset.root": str(tmp_path / "rollout"),
         "--robot.calibration_dir": str(tmp_path / "calibration")})
-    proc = subprocess.run(rollout, cwd=root, capture_output=True, text=True, env=env, timeout=900)
+    proc = subprocess.run(rollout, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     from lerobot.datasets import LeRobotDataset
 

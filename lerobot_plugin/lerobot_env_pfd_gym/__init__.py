@@ -5,14 +5,24 @@ only when ``lerobot-eval`` is given a ``--monitor`` option, runs the requested
 failure monitors on the evaluation episodes: ``--monitor pfd`` (also
 ``--monitor=pfd``, ``--monitor.type=pfd``, ``--monitor pfd,sampling,ace``) with
 settings ``--monitor.<name>=<value>`` (see :class:`options.MonitorConfig`).
-Without ``--monitor`` nothing but the env type is registered (and pfd-gym's
-own shipped checkpoints are made loadable, see :mod:`.checkpoints`), and
-``lerobot-eval`` behaves and writes exactly as without the plugin.
+Without ``--monitor`` nothing but the env type (and the ``metaworld`` robot and
+``metaworld_expert`` teleoperator) is registered, pfd-gym's own checkpoints are
+made loadable by ``lerobot-eval`` and ``lerobot-rollout`` (see :mod:`.checkpoints`),
+an unset ``MUJOCO_GL`` gets a headless default (`pfd_gym.mujoco_gl`), and both
+commands behave and write exactly as without the plugin.
 """
 
 from __future__ import annotations
 
 import sys
+
+import pfd_gym.data.video  # noqa: F401  (lerobot's torchcodec fallback warning in one line, see there)
+from pfd_gym.mujoco_gl import choose_mujoco_gl
+
+if "mujoco" not in sys.modules:
+    # a headless default for every MuJoCo env lerobot makes (its own metaworld too): egl or osmesa, as
+    # pfd_gym.envs chooses; a MUJOCO_GL the user set is kept
+    choose_mujoco_gl()
 
 from . import env_config  # noqa: F401  (registers --env.type=metaworld_shift)
 from .options import MonitorConfig, parse_monitor_args, split_monitor_args
@@ -67,6 +77,9 @@ def install_rollout(argv: list[str] | None = None):
 
 
 if _running_lerobot_rollout():
+    from .checkpoints import fix_checkpoint_args
+
+    fix_checkpoint_args(sys.argv, prog="lerobot-rollout")
     install_rollout()
 
 if _running_lerobot_eval():

@@ -1,4 +1,4 @@
-"""Let ``lerobot-eval --policy.path=...`` load pfd-gym's shipped checkpoints from any directory.
+"""Let ``lerobot-eval`` and ``lerobot-rollout --policy.path=...`` load pfd-gym's checkpoints from any directory.
 
 A SmolVLA trained by pfd-gym stores its VLM backbone as a repository-relative
 ``pfd_gym/assets/<dir>`` (``tiny_smolvlm`` for ``smolvla_mw4``,
@@ -24,8 +24,15 @@ def _policy_path_arg(argv: list[str]) -> tuple[int, str] | None:
     return None
 
 
-def fix_checkpoint_args(argv: list[str]) -> bool:
-    """Rewrite ``argv`` in place for a pfd-gym checkpoint; True if it was one."""
+#: where each lerobot command builds the policy's processors (the name its module looks up at call time)
+PROCESSOR_MODULES = {
+    "lerobot-eval": ("lerobot.scripts.lerobot_eval",),
+    "lerobot-rollout": ("lerobot.rollout.context",),
+}
+
+
+def fix_checkpoint_args(argv: list[str], prog: str = "lerobot-eval") -> bool:
+    """Rewrite ``argv`` of ``prog`` in place for a pfd-gym checkpoint; True if it was one."""
     found = _policy_path_arg(argv)
     if found is None:
         return False
@@ -46,17 +53,17 @@ def fix_checkpoint_args(argv: list[str]) -> bool:
     vlm_dir = resolve_vlm_dir(stored)  # FileNotFoundError names the shipped backbones
     if not any(a.startswith("--policy.vlm_model_name") for a in argv):
         argv.append(f"--policy.vlm_model_name={vlm_dir}")
-    _point_tokenizer_at(str(vlm_dir))
+    _point_tokenizer_at(str(vlm_dir), PROCESSOR_MODULES[prog])
     return True
 
 
-def _point_tokenizer_at(vlm_dir: str) -> None:
-    import lerobot.scripts.lerobot_eval as module
+def _point_tokenizer_at(vlm_dir: str, module_names: tuple[str, ...]) -> None:
+    import importlib
 
-    modules = [module]
+    modules = [importlib.import_module(name) for name in module_names]
     main = sys.modules.get("__main__")
-    if getattr(getattr(main, "__spec__", None), "name", "") == "lerobot.scripts.lerobot_eval":
-        modules.append(main)
+    if getattr(getattr(main, "__spec__", None), "name", "") in module_names:
+        modules.append(main)  # python -m lerobot.scripts.lerobot_eval
     for mod in modules:
         original = mod.make_pre_post_processors
 

@@ -69,6 +69,22 @@ class EpisodeCollector(PFDMonitorVectorWrapper):
         return out
 
 
+def check_can_end_episodes(env) -> None:
+    """--monitor.terminate_on_alarm ends a sub-env's episode at its alarm, which needs a vector env that
+    resets a finished sub-env within the same step or never (gymnasium's NEXT_STEP spends the next step on
+    the reset, so lerobot's loop would see a step the policy never chose)."""
+    from gymnasium.vector import AutoresetMode
+
+    mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+    if AutoresetMode(mode) == AutoresetMode.NEXT_STEP:
+        raise ValueError(
+            "--monitor.terminate_on_alarm needs an env type whose vector env autoresets SAME_STEP or DISABLED; "
+            f"this one ({type(env).__name__}) uses gymnasium's default NEXT_STEP (lerobot's own env types build "
+            "theirs so). Run without --monitor.terminate_on_alarm (alarms and detection times are still "
+            "reported), or use an env type that passes autoreset_mode=SAME_STEP, as --env.type=metaworld_shift does"
+        )
+
+
 class MonitorSession:
     def __init__(self, cfg: MonitorConfig):
         self.cfg = cfg
@@ -135,6 +151,8 @@ class MonitorSession:
 
     # ---- rollouts
     def run_rollout(self, original_rollout, env, policy, seeds=None, **kwargs):
+        if self.cfg.terminate_on_alarm:
+            check_can_end_episodes(env)
         monitors = self.monitors(policy, kwargs.get("preprocessor"), kwargs.get("postprocessor"))
         monitor = next(iter(monitors.values())) if self.online else InputRecorder(policy)
         wrapped = EpisodeCollector(

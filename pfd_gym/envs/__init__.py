@@ -11,7 +11,7 @@ Importing this package registers ``pfd_gym/MetaWorld-v0``::
 See docs/envs.md for the tasks, suites, shifts and their strengths.
 """
 
-from ._gl import choose_mujoco_gl
+from ..mujoco_gl import choose_mujoco_gl
 
 # Must run before anything below imports mujoco (it reads MUJOCO_GL once).
 MUJOCO_GL = choose_mujoco_gl()

@@ -15,6 +15,13 @@ def keep_lerobot_eval(monkeypatch):
     monkeypatch.setattr(module, "make_pre_post_processors", module.make_pre_post_processors)  # restored after
 
 
+@pytest.fixture
+def keep_lerobot_rollout(monkeypatch):
+    import lerobot.rollout.context as module
+
+    monkeypatch.setattr(module, "make_pre_post_processors", module.make_pre_post_processors)  # restored after
+
+
 def _checkpoint(tmp_path, vlm):
     (tmp_path / "config.json").write_text(json.dumps({"type": "smolvla", "vlm_model_name": vlm}))
     return tmp_path
@@ -41,3 +48,70 @@ def test_other_checkpoints_are_left_alone_and_a_missing_backbone_names_the_shipp
     path = _checkpoint(tmp_path / "b", "pfd_gym/assets/no_such_backbone")
     with pytest.raises(FileNotFoundError, match="smolvlm_256x8"):
         fix_checkpoint_args(["lerobot-eval", f"--policy.path={path}"])
+
+
+@pytest.mark.parametrize("name", ["smolvla_mw4", "smolvla_mw10"])
+def test_lerobot_rollout_takes_a_shipped_short_name_and_its_processors_find_the_backbone(
+        keep_lerobot_rollout, name, tmp_path, monkeypatch):
+    import lerobot.rollout.context as module
+
+    from pfd_gym.policies.checkpoints import reference_policy_dir
+
+    monkeypatch.chdir(tmp_path)  # outside the repository: nothing relative to the working directory
+    before = module.make_pre_post_processors
+    argv = ["lerobot-rollout", f"--policy.path={name}", "--strategy.type=episodic"]
+    assert fix_checkpoint_args(argv, prog="lerobot-rollout")
+    backbone = json.loads((reference_policy_dir(name) / "config.json").read_text())["vlm_model_name"]
+    assert argv == ["lerobot-rollout", f"--policy.path={reference_policy_dir(name)}", "--strategy.type=episodic",
+                    f"--policy.vlm_model_name={ASSETS_DIR / backbone.rsplit('/', 1)[-1]}"]
+    assert module.make_pre_post_processors is not before  # its tokenizer step is pointed at the backbone
+    seen = {}
+
+    def fake(*args, preprocessor_overrides=None, **kwargs):
+        seen.update(preprocessor_overrides)
+        return "pre", "post"
+
+    overrides = {"device_processor": {"device": "cpu"}}  # what lerobot-rollout passes, and the tokenizer's
+    assert module.make_pre_post_processors(policy_cfg=None, _original=fake, preprocessor_overrides=overrides) == (
+        "pre", "post")
+    assert seen == {"device_processor": {"device": "cpu"},
+                    "tokenizer_processor": {"tokenizer_name": str(ASSETS_DIR / backbone.rsplit("/", 1)[-1])}}
+
+
+def test_an_act_short_name_is_resolved_and_needs_no_backbone(keep_lerobot_rollout):
+    from pfd_gym.policies.checkpoints import reference_policy_dir
+
+    argv = ["lerobot-rollout", "--policy.path=act_mw4"]
+    assert not fix_checkpoint_args(argv, prog="lerobot-rollout")  # not a SmolVLA: nothing else to fix
+    assert argv == ["lerobot-rollout", f"--policy.path={reference_policy_dir('act_mw4')}"]
+
+
+@pytest.mark.slow
+def test_a_checkpoint_as_lerobot_train_writes_it_works_with_monitor_as_it_is(tmp_path):
+    """``<output_dir>/checkpoints/<step>/pretrained_model`` of a training run (pfd-train runs lerobot's own
+    training loop, so the layout is lerobot-train's), straight into ``lerobot-eval --monitor pfd``."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(tmp_path / "hf_lerobot"))
+
+    def run(args):
+        proc = subprocess.run(args, cwd=tmp_path, capture_output=True, text=True, env=env, timeout=900)
+        assert proc.returncode == 0, proc.stderr[-4000:]
+
+    data, out = tmp_path / "demo", tmp_path / "run"
+    run([sys.executable, "-m", "pfd_gym.data.record", "--tasks", "handle-press-v3", "--episodes-per-task", "1",
+         "--root", str(data)])
+    run([sys.executable, "-m", "pfd_gym.policies.train", "smolvla", "--dataset", str(data), "--steps", "2",
+         "--save-freq", "2", "--batch-size", "2", "--num-workers", "0", "--threads", "1", "--output-dir", str(out)])
+    pretrained = out / "checkpoints" / "000002" / "pretrained_model"
+    assert (pretrained / "config.json").is_file() and not (pretrained / "training.json").exists()
+    run([str(Path(sys.executable).parent / "lerobot-eval"), f"--policy.path={pretrained}", "--policy.device=cpu",
+         "--env.type=metaworld_shift", "--env.task=handle-press-v3", "--env.episode_length=6",
+         "--eval.n_episodes=1", "--eval.batch_size=1", f"--output_dir={tmp_path / 'eval'}", "--monitor", "pfd"])
+    info = json.loads((tmp_path / "eval" / "eval_info.json").read_text())
+    assert info["monitor"]["overall"]["pfd"]["num_failures"] + info["monitor"]["overall"]["pfd"]["num_successes"] == 1
+    traces = json.loads((tmp_path / "eval" / "monitor_traces.json").read_text())
+    assert min(traces["episodes"][0]["monitors"]["pfd"]["raw"]) > 0

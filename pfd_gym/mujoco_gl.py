@@ -6,6 +6,9 @@ envs render offscreen, so this module picks ``egl`` (hardware or Mesa's
 software EGL, shipped by ``libegl1`` + ``libegl-mesa0``) and falls back to
 ``osmesa`` (``libosmesa6``) when no EGL library is found. A value the user set
 is never overridden.
+
+It lives outside `pfd_gym.envs` so that the lerobot plugin can set the default for lerobot's own
+MuJoCo envs (``--env.type=metaworld``, ...) without importing Meta-World.
 """
 
 from __future__ import annotations
