@@ -57,8 +57,13 @@ class Scores:
         by_shard: dict[str, dict] = {}
         for m in run.sets["reference"]:
             by_shard.setdefault(m.shard.rel, {"path": m.shard.rel, "seeds": []})["seeds"].append(m.seed)
+        from ..monitors import MONITORS
+
         params = {"policy": run.name, "policy_id": run.fingerprint, "spec": spec,
                   "reference": list(by_shard.values()), "threads": self.config.threads}
+        version = MONITORS[spec["method"]].fit_version
+        if version > 1:  # earlier stores' keys stay what they were for the monitors whose fit is unchanged
+            params["fit_version"] = version
         return Job("fit", params, f"fits/{safe(run.name)}/{spec['method']}_{digest(params)}.pkl",
                    units=len(run.sets["reference"]))
 

@@ -74,6 +74,9 @@ class Monitor(BaseEstimator, ABC):
     #: need one (PFD and Sampling with ``reduce="normalized"``) sets its own, and :meth:`needs_reference`
     #: answers for parameters before a monitor is built
     requires_reference: bool = False
+    #: raised when a fit with the same settings learns another state (RND 2: float64 on one thread), so
+    #: that stores of fitted states (pfd-bench's ``fits/``) do not hand back one of the earlier kind
+    fit_version: int = 1
 
     @classmethod
     def needs_reference(cls, params: dict[str, Any] | None = None) -> bool:

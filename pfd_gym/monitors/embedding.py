@@ -9,17 +9,41 @@ Both are fitted on successful reference rollouts only.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import threading
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 
 import numpy as np
 import torch
 from sklearn.cluster import KMeans
 from sklearn.decomposition import PCA
+from threadpoolctl import threadpool_limits
 from torch import nn
 
 from ..perturb.policy_types import known_type, policy_type
 from .base import Monitor
 from .passes import capture_input
+
+# one fit at a time pins the thread count, so that concurrent fits cannot restore each other's setting
+_ONE_THREAD_LOCK = threading.RLock()
+
+
+@contextmanager
+def _one_thread() -> Iterator[None]:
+    """Run a fit on one CPU thread (torch's intra-op threads, OpenMP, BLAS), restoring the caller's counts.
+
+    A reduction split over threads sums in an order that depends on their
+    number, so a fit on one thread learns the same state whatever the
+    machine's thread count.  The counts come back also after an exception.
+    """
+    with _ONE_THREAD_LOCK:
+        threads = torch.get_num_threads()
+        try:
+            with threadpool_limits(limits=1):
+                torch.set_num_threads(1)
+                yield
+        finally:
+            torch.set_num_threads(threads)
 
 
 class EmbeddingMonitor(Monitor):
@@ -84,6 +108,7 @@ class PCAKMeans(EmbeddingMonitor):
     """
 
     name = "pca_kmeans"
+    fit_version = 2  # fitted on one thread
 
     def __init__(self, policy: nn.Module, n_components: int = 8, n_clusters: int = 8, seed: int = 0,
                  embedding_module: str | None = None):
@@ -98,8 +123,10 @@ class PCAKMeans(EmbeddingMonitor):
     def fit_embeddings(self, e: np.ndarray) -> "PCAKMeans":
         if len(e) < self.n_clusters:
             raise ValueError(f"{len(e)} reference embeddings are fewer than n_clusters={self.n_clusters}")
-        self.pca_ = PCA(n_components=min(self.n_components, *e.shape), random_state=self.seed).fit(e)
-        self.kmeans_ = KMeans(n_clusters=self.n_clusters, n_init=10, random_state=self.seed).fit(self.pca_.transform(e))
+        with _one_thread():  # PCA's LAPACK and KMeans' OpenMP loops give thread-count-dependent last bits
+            self.pca_ = PCA(n_components=min(self.n_components, *e.shape), random_state=self.seed).fit(e)
+            self.kmeans_ = KMeans(n_clusters=self.n_clusters, n_init=10, random_state=self.seed).fit(
+                self.pca_.transform(e))
         self._fitted_on_policy()
         return self
 
@@ -122,10 +149,14 @@ class RND(EmbeddingMonitor):
 
     Sizes are configurable; FIPER's target is d-1024-2048-4096-512, the
     defaults here are smaller for CPU use.  Embeddings are standardised with
-    the reference mean and std; training is seeded.
+    the reference mean and std; training is seeded, in float64 on one CPU
+    thread, so the fitted state does not depend on the machine's thread
+    count.  Scores are computed in the dtype of the fitted state (float64;
+    float32 for a state saved before fits were float64).
     """
 
     name = "rnd"
+    fit_version = 2  # float64 on one thread
 
     def __init__(self, policy: nn.Module, target_sizes: Sequence[int] = (256, 256, 64),
                  predictor_sizes: Sequence[int] = (256, 256, 64), epochs: int = 300, lr: float = 1e-3,
@@ -141,14 +172,20 @@ class RND(EmbeddingMonitor):
         return self.fit_embeddings(self.reference_embeddings(reference))
 
     def fit_embeddings(self, e: np.ndarray) -> "RND":
+        with _one_thread():
+            self._fit(torch.as_tensor(e, dtype=torch.float64))
+        self._fitted_on_policy()
+        return self
+
+    def _fit(self, x: torch.Tensor) -> None:
         g = torch.Generator().manual_seed(self.seed)
-        x = torch.as_tensor(e, dtype=torch.float32)
         self.mean_, self.std_ = x.mean(0), x.std(0, correction=0).clamp_min(1e-6)
         x = (x - self.mean_) / self.std_
         with torch.random.fork_rng(devices=[]):  # leaves the caller's random stream alone
             torch.manual_seed(self.seed)
-            self.target_ = _mlp([x.shape[1], *self.target_sizes]).requires_grad_(False)
-            self.predictor_ = _mlp([x.shape[1], *self.predictor_sizes])
+            # initialised as float32 layers (the same draws as before fits were float64), then cast
+            self.target_ = _mlp([x.shape[1], *self.target_sizes]).to(x.dtype).requires_grad_(False)
+            self.predictor_ = _mlp([x.shape[1], *self.predictor_sizes]).to(x.dtype)
         optimiser = torch.optim.Adam(self.predictor_.parameters(), lr=self.lr)
         with torch.enable_grad():
             for _ in range(self.epochs):
@@ -160,11 +197,10 @@ class RND(EmbeddingMonitor):
                     loss.backward()
                     optimiser.step()
         self.predictor_.requires_grad_(False)
-        self._fitted_on_policy()
-        return self
 
     @torch.no_grad()
     def score_embeddings(self, e: np.ndarray) -> np.ndarray:
         self.check_is_fitted()
-        x = (torch.as_tensor(e, dtype=torch.float32) - self.mean_) / self.std_
+        dtype = next(self.predictor_.parameters()).dtype  # float32 for a state saved before fits were float64
+        x = (torch.as_tensor(e, dtype=dtype) - self.mean_.to(dtype)) / self.std_.to(dtype)
         return (self.predictor_(x) - self.target_(x)).norm(dim=1).numpy()
