@@ -258,3 +258,48 @@ def action_conditional_entropy(points: ArrayLike, cell_size) -> np.ndarray:
             total += float(-(prob * np.log2(prob)).sum())
         out[b] = total / H
     return out
+
+
+def temporal_mmd(previous: torch.Tensor, current: torch.Tensor, shift: int, gamma: float | str = "median",
+                 dims=None) -> torch.Tensor:
+    """STAC's raw score (Sentinel, Agia et al. 2024): MMD^2 between two inferences' samples of the same steps.
+
+    ``previous`` and ``current`` are the K samples of two consecutive inferences, (K, H, d) each;
+    ``shift`` actions were executed between them, so ``previous[:, shift:]`` and ``current[:, :H-shift]``
+    predict the same H - shift steps. Each sample's overlap (restricted to the action dims ``dims``,
+    all by default) is one flattened point; the score is the biased (V-statistic) squared MMD
+
+        MMD^2 = mean_ij k(x_i, x_j) + mean_ij k(y_i, y_j) - 2 mean_ij k(x_i, y_j),  k(a, b) = exp(-gamma |a - b|^2)
+
+    with ``gamma`` a number or ``"median"``: 1 / (2 m), m the median of the nonzero squared distances
+    between the 2K pooled points (0 when all points coincide). Computed in float64.
+
+    Example: the same K samples twice give 0; two far-apart sets give close to 2 (each set's own
+    kernel mean is 1, the cross term about 0):
+        >>> import torch
+        >>> a = torch.zeros(3, 4, 1); a[1] += 0.1; a[2] -= 0.1
+        >>> float(temporal_mmd(a, a, shift=1))
+        0.0
+        >>> round(float(temporal_mmd(a, a + 10.0, shift=1, gamma=1.0)), 6)
+        1.923471
+    """
+    if previous.ndim != 3 or previous.shape != current.shape:
+        raise ValueError(f"temporal_mmd expects two (K, H, d) sample sets of one shape, got "
+                         f"{tuple(previous.shape)} and {tuple(current.shape)}")
+    K, H, d = current.shape
+    if not 1 <= shift < H:
+        raise ValueError(f"shift must be in [1, H) so that the two inferences overlap (H = {H}), got {shift}")
+    keep = list(range(d)) if dims is None else list(dims)
+    x = previous[:, shift:, keep].reshape(K, -1).double()
+    y = current[:, : H - shift, keep].reshape(K, -1).double()
+    z = torch.cat([x, y])
+    sq = torch.cdist(z, z).pow(2)
+    if isinstance(gamma, str):
+        if gamma != "median":
+            raise ValueError(f"gamma must be a number or 'median', got {gamma!r}")
+        nonzero = sq[sq > 0]
+        if nonzero.numel() == 0:
+            return torch.zeros((), dtype=torch.float64)
+        gamma = 1.0 / (2.0 * float(nonzero.median()))
+    k = torch.exp(-float(gamma) * sq)
+    return k[:K, :K].mean() + k[K:, K:].mean() - 2.0 * k[:K, K:].mean()

@@ -12,14 +12,14 @@ import draccus
 class MonitorConfig:
     """Settings of ``--monitor``; each is given as ``--monitor.<name>=<value>``."""
 
-    # Monitors to run, comma-separated: pfd, sampling, ace, pca_kmeans, rnd, activation_noise. Several score the
-    # same episodes.
+    # Monitors to run, comma-separated: pfd, sampling, ace, pca_kmeans, rnd, activation_noise, stac. Several
+    # score the same episodes.
     type: str = "pfd"
     # PFD's perturbation scale (default: the policy type's preset).
     sigma: float | None = None
     # activation_noise's sigma: the noise's RMS relative to each token's activation RMS (default 0.1).
     noise_sigma: float | None = None
-    # K: PFD / activation_noise variants, or Sampling / ACE samples.
+    # K: PFD / activation_noise variants, or Sampling / ACE / STAC samples.
     num_variants: int = 5
     # PFD's rank r.
     rank: int = 64
@@ -48,7 +48,7 @@ class MonitorConfig:
     terminate_on_alarm: bool = False
     # Score off the critical path (--monitor.async=true): the executed chunk comes back at the unmonitored
     # latency and the other variants run in a worker thread; same actions, same scores (pfd, sampling, ace,
-    # activation_noise).
+    # activation_noise, stac).
     # `async` is a Python keyword, so the field is `asynchronous` and --monitor.async is mapped onto it.
     asynchronous: bool = False
     # ACE: the env's action scale for delta actions (Meta-World: 0.01, pfd_gym.envs.METAWORLD_ACTION_SCALE);
@@ -122,9 +122,9 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
             "monitors or --monitor.record_reference the scores are computed after the episodes anyway\n"
         )
         sys.exit(2)
-    if cfg.asynchronous and cfg.names[0] not in ("pfd", "sampling", "ace", "activation_noise"):
+    if cfg.asynchronous and cfg.names[0] not in ("pfd", "sampling", "ace", "activation_noise", "stac"):
         sys.stderr.write(
-            f"{prog}: error: --monitor.async needs pfd, sampling, ace or activation_noise, got {cfg.type}\n"
+            f"{prog}: error: --monitor.async needs pfd, sampling, ace, activation_noise or stac, got {cfg.type}\n"
         )
         sys.exit(2)
     from pfd_gym.baseline import parse_baseline

@@ -106,6 +106,7 @@ class MonitorSession:
         return {
             "pfd": {"sigma": c.sigma, "rank": c.rank, "num_variants": c.num_variants, "seed": c.seed},
             "sampling": {"num_variants": c.num_variants, "seed": c.seed},
+            "stac": {"num_variants": c.num_variants, "seed": c.seed},
             "ace": {"num_variants": c.num_variants, "seed": c.seed,
                     **({"positions": "delta", "scale": c.ace_scale} if c.ace_scale else {"positions": "absolute"})},
             "pca_kmeans": {"n_components": c.n_components, "n_clusters": c.n_clusters, "seed": c.seed},

@@ -35,11 +35,13 @@ SHIFTED = tuple(s for s in SHIFTS if s != "none")
 #: the default methods (the main tables); every method a config may name is ``ALL_METHODS``
 METHODS = ("pfd", "sampling", "ace", "pca_kmeans", "rnd")
 #: methods scored only when named (``--methods pfd,activation_noise,...``): activation noise, the second
-#: second perturbation family (`pfd_gym.monitors.ActivationNoise`)
-OPTIONAL_METHODS = ("activation_noise",)
+#: perturbation family (`pfd_gym.monitors.ActivationNoise`), and STAC (`pfd_gym.monitors.STAC`)
+OPTIONAL_METHODS = ("activation_noise", "stac")
 ALL_METHODS = METHODS + OPTIONAL_METHODS
 METHOD_LABELS = {"pfd": "PFD", "sampling": "Sampling", "ace": "ACE", "pca_kmeans": "PCA-KMeans", "rnd": "RND",
-                 "activation_noise": "ActNoise"}
+                 "activation_noise": "ActNoise", "stac": "STAC"}
+#: the methods that draw K samples of a stochastic policy's noise (none applies to a deterministic policy)
+SAMPLING_METHODS = ("sampling", "ace", "stac")
 #: the methods whose u_t is a variance of K chunks, which ``reduce`` applies to (`pfd_gym.monitors.base.VarianceMonitor`)
 VARIANCE_METHODS = ("pfd", "sampling", "activation_noise")
 #: the methods that perturb target layers, which ``target_ablation`` applies to

@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from ..files import read_json
+from .config import SAMPLING_METHODS
 from .executor import Job
 from .sets import PolicyRun
 from .store import digest, safe
@@ -46,12 +47,12 @@ class Scores:
             noise = DEFAULT_SIGMA if cfg.noise_sigma is None else cfg.noise_sigma
             return {"method": method, "sigma": float(extra.pop("sigma", noise)), "num_variants": k,
                     "seed": cfg.monitor_seed, **extra}
-        if method in ("sampling", "ace"):
+        if method in SAMPLING_METHODS:
             return {"method": method, "num_samples": k, "seed": cfg.monitor_seed, **extra}
         return {"method": method, "seed": cfg.monitor_seed, **extra}
 
     def applicable(self, run: PolicyRun, method: str) -> bool:
-        return run.stochastic or method not in ("sampling", "ace")
+        return run.stochastic or method not in SAMPLING_METHODS
 
     def fit_job(self, run: PolicyRun, spec: dict) -> Job:
         by_shard: dict[str, dict] = {}

@@ -18,12 +18,14 @@ from .reference import (
 )
 from .relative import BaselineRelative
 from .sampling import Sampling
+from .stac import STAC
 
 __all__ = [
     "ACE",
     "MONITORS",
     "PFD",
     "RND",
+    "STAC",
     "AbsolutePositions",
     "ActivationNoise",
     "AsyncMonitor",
