@@ -12,12 +12,11 @@ import os
 import pty
 import shutil
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
-from test_rollout_monitor import _Lines, column
+from test_rollout_monitor import _Lines, column, stop_after_corrections
 from test_rollout_robot import LEROBOT_ROLLOUT
 
 from pfd_gym.data import columns as C
@@ -116,11 +115,6 @@ def _leader_action():
     return np.array(ast.literal_eval(value), dtype=np.float32)
 
 
-def _steps(run):
-    path = run / "robot.jsonl"
-    return len(path.read_text().splitlines()) if path.exists() else 0
-
-
 @pytest.mark.slow
 def test_dagger_alarm_hands_over_to_the_third_party_teleoperator(checkpoint, site, tmp_path):
     cmd = command(checkpoint, tmp_path, "--strategy.type=dagger", "--strategy.record_autonomous=true",
@@ -131,19 +125,7 @@ def test_dagger_alarm_hands_over_to_the_third_party_teleoperator(checkpoint, sit
                             env=environment(site, tmp_path))
     os.close(slave)
     out = _Lines(proc.stdout)
-    try:
-        out.wait_for("handing over to the teleoperator", proc)
-        out.wait_for("paused -> correcting", proc)
-        deadline = time.monotonic() + 300
-        while _steps(tmp_path) < 8 and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.05)
-        os.write(master, b"\x1b")  # Esc: stop
-        proc.wait(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        os.close(master)
-    assert proc.returncode == 0, "".join(out.lines[-40:])
+    stop_after_corrections(proc, out, master, tmp_path / "robot.jsonl", 8)
     ds, steps, record = load(tmp_path)
     flags = [bool(ds[i]["intervention"]) for i in range(ds.num_frames)]
     # frame 0 is the policy's (its first inference alarms); the leader drives every recorded frame after it
