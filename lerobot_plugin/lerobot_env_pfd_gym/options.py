@@ -110,6 +110,15 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
             f"choose from {', '.join(MONITORS)}\n"
         )
         sys.exit(2)
+    labelled = [n for n in cfg.names if getattr(MONITORS[n], "needs_failure_labels", False)]
+    if labelled:
+        sys.stderr.write(
+            f"{prog}: error: --monitor {labelled[0]} trains on failed and successful rollouts of other tasks, which "
+            f"{prog}'s reference set (successful episodes only) cannot give; fit it in Python "
+            f"(pfd_gym.monitors.LearnedDetector(policy, heldout_tasks=[...]).fit(rollouts)) and use it with the "
+            f"Gymnasium wrapper\n"
+        )
+        sys.exit(2)
     single_only = [o for o, v in (("calibration", cfg.calibration), ("threshold", cfg.threshold is not None),
                                   ("calibrate", cfg.calibrate),
                                   ("terminate_on_alarm", cfg.terminate_on_alarm)) if v]

@@ -6,6 +6,7 @@ from .asynchronous import AsyncMonitor, PendingScore, WorkerError
 from .base import Monitor, NotFittedError, describe_policy, weights_fingerprint
 from .embedding import RND, EmbeddingMonitor, PCAKMeans
 from .factory import MONITORS, make_monitor, normalizer_stats
+from .learned import LearnedDetector
 from .pfd import PFD
 from .reference import (
     InputRecorder,
@@ -33,6 +34,7 @@ __all__ = [
     "DeltaPositions",
     "EmbeddingMonitor",
     "InputRecorder",
+    "LearnedDetector",
     "Monitor",
     "NotFittedError",
     "PCAKMeans",

@@ -29,7 +29,7 @@ _ONE_THREAD_LOCK = threading.RLock()
 
 
 @contextmanager
-def _one_thread() -> Iterator[None]:
+def one_thread() -> Iterator[None]:
     """Run a fit on one CPU thread (torch's intra-op threads, OpenMP, BLAS), restoring the caller's counts.
 
     A reduction split over threads sums in an order that depends on their
@@ -123,7 +123,7 @@ class PCAKMeans(EmbeddingMonitor):
     def fit_embeddings(self, e: np.ndarray) -> "PCAKMeans":
         if len(e) < self.n_clusters:
             raise ValueError(f"{len(e)} reference embeddings are fewer than n_clusters={self.n_clusters}")
-        with _one_thread():  # PCA's LAPACK and KMeans' OpenMP loops give thread-count-dependent last bits
+        with one_thread():  # PCA's LAPACK and KMeans' OpenMP loops give thread-count-dependent last bits
             self.pca_ = PCA(n_components=min(self.n_components, *e.shape), random_state=self.seed).fit(e)
             self.kmeans_ = KMeans(n_clusters=self.n_clusters, n_init=10, random_state=self.seed).fit(
                 self.pca_.transform(e))
@@ -135,7 +135,7 @@ class PCAKMeans(EmbeddingMonitor):
         return self.kmeans_.transform(self.pca_.transform(e)).min(axis=1)
 
 
-def _mlp(sizes: Sequence[int]) -> nn.Sequential:
+def mlp(sizes: Sequence[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
         layers.append(nn.Linear(a, b))
@@ -172,7 +172,7 @@ class RND(EmbeddingMonitor):
         return self.fit_embeddings(self.reference_embeddings(reference))
 
     def fit_embeddings(self, e: np.ndarray) -> "RND":
-        with _one_thread():
+        with one_thread():
             self._fit(torch.as_tensor(e, dtype=torch.float64))
         self._fitted_on_policy()
         return self
@@ -184,8 +184,8 @@ class RND(EmbeddingMonitor):
         with torch.random.fork_rng(devices=[]):  # leaves the caller's random stream alone
             torch.manual_seed(self.seed)
             # initialised as float32 layers (the same draws as before fits were float64), then cast
-            self.target_ = _mlp([x.shape[1], *self.target_sizes]).to(x.dtype).requires_grad_(False)
-            self.predictor_ = _mlp([x.shape[1], *self.predictor_sizes]).to(x.dtype)
+            self.target_ = mlp([x.shape[1], *self.target_sizes]).to(x.dtype).requires_grad_(False)
+            self.predictor_ = mlp([x.shape[1], *self.predictor_sizes]).to(x.dtype)
         optimiser = torch.optim.Adam(self.predictor_.parameters(), lr=self.lr)
         with torch.enable_grad():
             for _ in range(self.epochs):

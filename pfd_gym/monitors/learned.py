@@ -1,0 +1,130 @@
+"""A learned cross-task failure detector in SAFE's protocol (Gu et al. 2025): it needs failure labels.
+
+A small MLP on the policy's final embedding e_t (the input of the action output projection,
+averaged over the chunk, as PCA-KMeans and RND read it) and, optionally, the inference index,
+trained to tell the inferences of failed rollouts from those of successful ones (every inference
+of a rollout takes the rollout's label, class-balanced binary cross-entropy). SAFE evaluates such
+a detector on tasks it was not trained on; here the split is part of the monitor:
+``heldout_tasks`` names the tasks (``RecordedRollout.meta["task"]``) that ``fit`` must never
+train on, and ``fit`` trains on the other rollouts it is given and records them in
+``train_tasks_``. Unlike every other monitor here, it needs failed rollouts to fit.
+
+The fit runs in float64 on one CPU thread (as RND's), so its state does not depend on the
+machine's thread count. u_t is the predicted probability that the rollout fails.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import nn
+
+from .embedding import EmbeddingMonitor, mlp, one_thread
+
+
+class LearnedDetector(EmbeddingMonitor):
+    """u_t = P(failure | e_t[, inference index]) from an MLP trained on labelled rollouts of other tasks.
+
+    ``fit(rollouts)`` takes recorded rollouts with ``success`` set (both outcomes present among the
+    rollouts it trains on) and ``meta["task"]`` set when ``heldout_tasks`` is given; rollouts of a
+    held-out task are left out of training, never looked at.
+    """
+
+    name = "learned"
+    requires_reference = True
+    #: the one monitor whose fit needs failed rollouts
+    needs_failure_labels = True
+
+    def __init__(self, policy: nn.Module, hidden: Sequence[int] = (64,), epochs: int = 300, lr: float = 1e-2,
+                 weight_decay: float = 1e-4, use_index: bool = True, heldout_tasks: Sequence[str] = (),
+                 seed: int = 0, embedding_module: str | None = None):
+        super().__init__(policy, embedding_module)
+        self.hidden = tuple(int(h) for h in hidden)
+        self.epochs, self.lr, self.weight_decay = int(epochs), float(lr), float(weight_decay)
+        self.use_index = bool(use_index)
+        self.heldout_tasks = tuple(str(t) for t in heldout_tasks)
+        self.seed = int(seed)
+        self._index: list[int] = []
+
+    # ---- episodes: the inference index of each entry
+    def _resize_entries(self, num_entries: int) -> None:
+        self._index = [0] * num_entries
+
+    def _start_entry(self, index: int, episode: int) -> None:
+        self._index[index] = 0
+
+    def _features(self, e: np.ndarray, index: np.ndarray) -> np.ndarray:
+        e = np.asarray(e, dtype=np.float64)
+        return np.concatenate([e, np.log1p(index)[:, None]], axis=1) if self.use_index else e
+
+    # ---- fit
+    def training_rollouts(self, rollouts) -> list:
+        """The rollouts ``fit`` trains on: every one whose task is not held out (checked, see the module)."""
+        rollouts = list(getattr(rollouts, "rollouts", rollouts))
+        if self.heldout_tasks:
+            untagged = [i for i, r in enumerate(rollouts) if "task" not in r.meta]
+            if untagged:
+                raise ValueError(f"rollouts {untagged} have no meta['task'], so the held-out split "
+                                 f"{list(self.heldout_tasks)} cannot be kept; record them with their task")
+        return [r for r in rollouts if r.meta.get("task") not in self.heldout_tasks]
+
+    def fit(self, rollouts) -> "LearnedDetector":
+        train = self.training_rollouts(rollouts)
+        unlabelled = [i for i, r in enumerate(train) if r.success is None]
+        if unlabelled:
+            raise ValueError(f"the learned detector needs each rollout's outcome; rollouts {unlabelled} have none")
+        outcomes = {bool(r.success) for r in train}
+        if outcomes != {True, False}:
+            raise ValueError(
+                "the learned detector needs failed and successful rollouts to train on (outside the held-out "
+                f"tasks), got only {'successes' if True in outcomes else 'failures' if outcomes else 'nothing'}"
+            )
+        rows, labels = [], []
+        for rollout in train:
+            e = np.concatenate([self.embed(b, z)[1].cpu().numpy() for b, z in rollout.batches()])
+            rows.append(self._features(e, np.arange(len(e), dtype=np.float64)))
+            labels.append(np.full(len(e), 0.0 if rollout.success else 1.0))
+        x, y = torch.as_tensor(np.concatenate(rows)), torch.as_tensor(np.concatenate(labels))
+        with one_thread():
+            self._fit(x, y)
+        self.train_tasks_ = sorted({str(r.meta.get("task")) for r in train if "task" in r.meta})
+        self._fitted_on_policy()
+        return self
+
+    def _fit(self, x: torch.Tensor, y: torch.Tensor) -> None:
+        self.mean_, self.std_ = x.mean(0), x.std(0, correction=0).clamp_min(1e-6)
+        x = (x - self.mean_) / self.std_
+        with torch.random.fork_rng(devices=[]):  # leaves the caller's random stream alone
+            torch.manual_seed(self.seed)
+            self.model_ = mlp([x.shape[1], *self.hidden, 1]).to(torch.float64)
+        positive = float(y.sum())
+        loss_fn = nn.BCEWithLogitsLoss(pos_weight=torch.tensor((len(y) - positive) / positive, dtype=torch.float64))
+        optimiser = torch.optim.Adam(self.model_.parameters(), lr=self.lr, weight_decay=self.weight_decay)
+        with torch.enable_grad():
+            for _ in range(self.epochs):  # full batch: a few thousand inferences
+                loss = loss_fn(self.model_(x).squeeze(1), y)
+                optimiser.zero_grad()
+                loss.backward()
+                optimiser.step()
+        self.model_.requires_grad_(False)
+
+    # ---- score
+    @torch.no_grad()
+    def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
+        chunk, e = self.embed(batch, noise)
+        B = e.shape[0]
+        if len(self._index) == B and B > 1:  # one episode per entry (a vector env)
+            index = np.array(self._index, dtype=np.float64)
+            self._index = [i + 1 for i in self._index]
+        else:  # one episode: the rows are its consecutive inferences
+            index = self._index[0] + np.arange(B, dtype=np.float64)
+            self._index[0] += B
+        return chunk, torch.as_tensor(self.score_features(self._features(e.cpu().numpy(), index)), dtype=torch.float32)
+
+    @torch.no_grad()
+    def score_features(self, features: np.ndarray) -> np.ndarray:
+        self.check_is_fitted()
+        x = (torch.as_tensor(features, dtype=torch.float64) - self.mean_) / self.std_
+        return torch.sigmoid(self.model_(x).squeeze(1)).numpy()
