@@ -126,14 +126,18 @@ def test_rnd_error_is_lower_on_its_training_embeddings():
 MONITOR_NAMES = list(MONITORS)
 SMALL = {"pfd": {"sigma": 0.5}, "sampling": {}, "ace": {"scale": 0.01},
          "pca_kmeans": {"n_components": 3, "n_clusters": 2}, "rnd": {"epochs": 2},
-         "activation_noise": {"sigma": 0.5}}
+         "activation_noise": {"sigma": 0.5}, "stac": {"shift": 5}, "learned": {"epochs": 2}}
 
 
 @pytest.fixture(params=MONITOR_NAMES)
 def monitor(request, smolvla, reference):
     """Each monitor, built by the project's factory and fitted where it needs a reference set."""
+    from dataclasses import replace
+
     policy, _ = smolvla
     m = make_monitor(request.param, policy, **SMALL[request.param])
+    if getattr(m, "needs_failure_labels", False):  # the learned detector: the same rollouts, half labelled failed
+        return m.fit([replace(r, success=i % 2 == 0) for i, r in enumerate(reference.rollouts)])
     return m.fit(reference) if m.requires_reference else m
 
 

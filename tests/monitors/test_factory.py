@@ -44,7 +44,7 @@ def _bench_spec(name: str) -> dict:
     """What pfd-bench's Runner.spec gives for the plugin's options above."""
     if name == "pfd":
         return {"method": "pfd", "sigma": SIGMA, "num_variants": K, "rank": 64, "seed": 0}
-    if name in ("sampling", "ace"):
+    if name in ("sampling", "ace", "stac"):
         return {"method": name, "num_samples": K, "seed": 0}
     if name == "activation_noise":  # its own sigma (--monitor.noise_sigma), at its default here
         return {"method": name, "num_variants": K, "seed": 0}
@@ -53,8 +53,9 @@ def _bench_spec(name: str) -> dict:
     return {"method": name, "seed": 0, "n_components": 2, "n_clusters": 2}
 
 
-@pytest.mark.parametrize("name", list(MONITORS))
+@pytest.mark.parametrize("name", [n for n in MONITORS if not getattr(MONITORS[n], "needs_failure_labels", False)])
 def test_plugin_bench_and_factory_build_the_same_monitor(shipped, name):
+    """Every monitor the plugin and the bench take by name (the learned detector needs labels: neither does)."""
     cfg = MonitorConfig(type=name, sigma=SIGMA, num_variants=K, rnd_epochs=RND_EPOCHS, n_components=2, n_clusters=2)
     assert cfg.ace_scale == METAWORLD_ACTION_SCALE
     plugin = MonitorSession(cfg).build(name, shipped.policy, shipped.preprocessor, shipped.postprocessor)
