@@ -99,6 +99,17 @@ def split_monitor_args(argv: list[str]) -> tuple[list[str] | None, list[str]]:
     return (mine if found else None), rest
 
 
+#: monitors the lerobot commands cannot build, and what to do instead
+NOT_FROM_THE_COMMAND_LINE = {
+    "learned": "it trains on failed and successful rollouts of other tasks, which {prog}'s reference set "
+               "(successful episodes only) cannot give; fit it in Python "
+               "(pfd_gym.monitors.LearnedDetector(policy, heldout_tasks=[...]).fit(rollouts)) and use it with the "
+               "Gymnasium wrapper",
+    "ensemble": "it needs its members (other trainings of the policy), which {prog} has no option for; build it "
+                "in Python (pfd_gym.monitors.Ensemble(policy, members)) and use it with the Gymnasium wrapper",
+}
+
+
 def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorConfig:
     cfg = draccus.parse(config_class=MonitorConfig, args=args)
     from pfd_gym.monitors import MONITORS
@@ -110,14 +121,10 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
             f"choose from {', '.join(MONITORS)}\n"
         )
         sys.exit(2)
-    labelled = [n for n in cfg.names if getattr(MONITORS[n], "needs_failure_labels", False)]
-    if labelled:
-        sys.stderr.write(
-            f"{prog}: error: --monitor {labelled[0]} trains on failed and successful rollouts of other tasks, which "
-            f"{prog}'s reference set (successful episodes only) cannot give; fit it in Python "
-            f"(pfd_gym.monitors.LearnedDetector(policy, heldout_tasks=[...]).fit(rollouts)) and use it with the "
-            f"Gymnasium wrapper\n"
-        )
+    offline = [n for n in cfg.names if n in NOT_FROM_THE_COMMAND_LINE]
+    if offline:
+        name = offline[0]
+        sys.stderr.write(f"{prog}: error: --monitor {name}: {NOT_FROM_THE_COMMAND_LINE[name].format(prog=prog)}\n")
         sys.exit(2)
     single_only = [o for o, v in (("calibration", cfg.calibration), ("threshold", cfg.threshold is not None),
                                   ("calibrate", cfg.calibrate),

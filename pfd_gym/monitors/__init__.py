@@ -5,6 +5,7 @@ from .activation_noise import ActivationNoise
 from .asynchronous import AsyncMonitor, PendingScore, WorkerError
 from .base import Monitor, NotFittedError, describe_policy, weights_fingerprint
 from .embedding import RND, EmbeddingMonitor, PCAKMeans
+from .ensemble import Ensemble
 from .factory import MONITORS, make_monitor, normalizer_stats
 from .learned import LearnedDetector
 from .pfd import PFD
@@ -33,6 +34,7 @@ __all__ = [
     "BaselineRelative",
     "DeltaPositions",
     "EmbeddingMonitor",
+    "Ensemble",
     "InputRecorder",
     "LearnedDetector",
     "Monitor",

@@ -17,6 +17,7 @@ from .ace import ACE
 from .activation_noise import ActivationNoise
 from .base import Monitor
 from .embedding import RND, PCAKMeans
+from .ensemble import Ensemble
 from .learned import LearnedDetector
 from .pfd import PFD
 from .sampling import Sampling
@@ -24,7 +25,7 @@ from .stac import STAC
 
 #: monitors by name, as the plugin and the benchmark select them
 MONITORS: dict[str, type[Monitor]] = {m.name: m for m in (PFD, Sampling, ACE, PCAKMeans, RND, ActivationNoise, STAC,
-                                                           LearnedDetector)}
+                                                           LearnedDetector, Ensemble)}
 
 #: K is ``num_variants`` for PFD and activation noise and ``num_samples`` for the sampling-based monitors
 _K_PARAM = {"pfd": "num_variants", "activation_noise": "num_variants", "sampling": "num_samples", "ace": "num_samples",
@@ -87,7 +88,8 @@ def make_monitor(
     baseline=None,
     **params: Any,
 ) -> Monitor:
-    """Monitor ``name`` (``pfd``, ``sampling``, ``ace``, ``pca_kmeans``, ``rnd``, ``activation_noise``, ``stac``, ``learned``).
+    """Monitor ``name`` (``pfd``, ``sampling``, ``ace``, ``pca_kmeans``, ``rnd``, ``activation_noise``, ``stac``, ``learned``,
+    ``ensemble``).
 
     ``params`` are the monitor's own ``__init__`` keywords; ``num_variants``
     is K for any monitor that has one (PFD's and activation noise's variants,

@@ -126,7 +126,8 @@ def test_rnd_error_is_lower_on_its_training_embeddings():
 MONITOR_NAMES = list(MONITORS)
 SMALL = {"pfd": {"sigma": 0.5}, "sampling": {}, "ace": {"scale": 0.01},
          "pca_kmeans": {"n_components": 3, "n_clusters": 2}, "rnd": {"epochs": 2},
-         "activation_noise": {"sigma": 0.5}, "stac": {"shift": 5}, "learned": {"epochs": 2}}
+         "activation_noise": {"sigma": 0.5}, "stac": {"shift": 5}, "learned": {"epochs": 2},
+         "ensemble": {}}
 
 
 @pytest.fixture(params=MONITOR_NAMES)
@@ -135,7 +136,12 @@ def monitor(request, smolvla, reference):
     from dataclasses import replace
 
     policy, _ = smolvla
-    m = make_monitor(request.param, policy, **SMALL[request.param])
+    params = dict(SMALL[request.param])
+    if request.param == "ensemble":  # two random members of the same tiny class stand in for trained ones
+        from pfd_gym.policies import make_policy_from_config, tiny_smolvla_config
+
+        params["members"] = [make_policy_from_config(tiny_smolvla_config()) for _ in range(2)]
+    m = make_monitor(request.param, policy, **params)
     if getattr(m, "needs_failure_labels", False):  # the learned detector: the same rollouts, half labelled failed
         return m.fit([replace(r, success=i % 2 == 0) for i, r in enumerate(reference.rollouts)])
     return m.fit(reference) if m.requires_reference else m

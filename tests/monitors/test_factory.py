@@ -4,7 +4,7 @@ options, and a threshold or fitted state belongs to the weights it was made with
 import pytest
 import torch
 from conftest import _observation
-from lerobot_env_pfd_gym.options import MonitorConfig
+from lerobot_env_pfd_gym.options import NOT_FROM_THE_COMMAND_LINE, MonitorConfig
 from lerobot_env_pfd_gym.session import MonitorSession
 
 from pfd_gym import CalibrationRecord
@@ -53,9 +53,9 @@ def _bench_spec(name: str) -> dict:
     return {"method": name, "seed": 0, "n_components": 2, "n_clusters": 2}
 
 
-@pytest.mark.parametrize("name", [n for n in MONITORS if not getattr(MONITORS[n], "needs_failure_labels", False)])
+@pytest.mark.parametrize("name", [n for n in MONITORS if n not in NOT_FROM_THE_COMMAND_LINE])
 def test_plugin_bench_and_factory_build_the_same_monitor(shipped, name):
-    """Every monitor the plugin and the bench take by name (the learned detector needs labels: neither does)."""
+    """Every monitor the plugin and the bench take by name (not the learned detector and the ensemble)."""
     cfg = MonitorConfig(type=name, sigma=SIGMA, num_variants=K, rnd_epochs=RND_EPOCHS, n_components=2, n_clusters=2)
     assert cfg.ace_scale == METAWORLD_ACTION_SCALE
     plugin = MonitorSession(cfg).build(name, shipped.policy, shipped.preprocessor, shipped.postprocessor)
