@@ -33,7 +33,8 @@ class Ensemble(VarianceMonitor):
     Example (``policy`` and ``batch`` as for :class:`~pfd_gym.PFD`; random members stand in for
     trained ones):
         >>> from pfd_gym.policies import make_policy_from_config, tiny_smolvla_config
-        >>> others = [make_policy_from_config(tiny_smolvla_config()) for _ in range(2)]
+        >>> others = [make_policy_from_config(tiny_smolvla_config()) for _ in range(2)]  # lerobot says what it builds
+        Reducing ...
         >>> ensemble = Ensemble(policy, others)
         >>> chunk, u = ensemble.predict(batch)
         >>> chunk.shape[0], bool(u[0] > 0)
