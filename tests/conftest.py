@@ -27,12 +27,18 @@ def _policy_batch(pre, obs) -> dict:
     return {k: v for k, v in pre(obs).items() if k.startswith("observation") or k == "task"}
 
 
-def tiny_smolvla(batch: int) -> tuple:
-    """A tiny random-weight SmolVLA (real lerobot class, seed 0) and a pre-processed batch of ``batch``."""
+def tiny_smolvla_and_preprocessor() -> tuple:
+    """A tiny random-weight SmolVLA (real lerobot class, seed 0) and its preprocessor."""
     torch.manual_seed(0)
     config = tiny_smolvla_config()
     policy = make_policy_from_config(config)
     pre, _ = make_processors(config)
+    return policy, pre
+
+
+def tiny_smolvla(batch: int) -> tuple:
+    """A tiny random-weight SmolVLA (real lerobot class, seed 0) and a pre-processed batch of ``batch``."""
+    policy, pre = tiny_smolvla_and_preprocessor()
     return policy, _policy_batch(pre, _observation(batch))
 
 

@@ -6,7 +6,7 @@ import pkgutil
 
 import pytest
 import torch
-from conftest import _observation, _policy_batch
+from conftest import _observation, _policy_batch, tiny_smolvla_and_preprocessor
 
 import pfd_gym
 
@@ -27,12 +27,8 @@ def globs():
     """What the examples call ``policy``, ``preprocessor``, ``batch`` and ``reference``."""
     from pfd_gym.monitors import InputRecorder as Recorder
     from pfd_gym.monitors import ReferenceSet
-    from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config
 
-    torch.manual_seed(0)
-    config = tiny_smolvla_config()
-    policy = make_policy_from_config(config)
-    pre, _ = make_processors(config)
+    policy, pre = tiny_smolvla_and_preprocessor()
     batch = _policy_batch(pre, _observation(1))
     recorder = Recorder(policy)
     rollouts = []

@@ -75,8 +75,9 @@ def check_can_end_episodes(env) -> None:
     the reset, so lerobot's loop would see a step the policy never chose)."""
     from gymnasium.vector import AutoresetMode
 
-    mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
-    if AutoresetMode(mode) == AutoresetMode.NEXT_STEP:
+    from pfd_gym.wrapper.vector import autoreset_mode
+
+    if autoreset_mode(env) == AutoresetMode.NEXT_STEP:
         raise ValueError(
             "--monitor.terminate_on_alarm needs an env type whose vector env autoresets SAME_STEP or DISABLED; "
             f"this one ({type(env).__name__}) uses gymnasium's default NEXT_STEP (lerobot's own env types build "

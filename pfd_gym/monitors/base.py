@@ -157,6 +157,11 @@ class Monitor(BaseEstimator, ABC):
     def _start_entry(self, index: int, episode: int) -> None:
         """Draw what entry ``index`` keeps for the whole of episode ``episode``."""
 
+    def _row_entries(self, batch_rows: int) -> list[int]:
+        """The entry each row of a checked batch belongs to: row b to entry b (one episode per entry), or
+        every row to entry 0 (one episode: the rows are its consecutive inferences, in order)."""
+        return list(range(batch_rows)) if len(self._episodes) == batch_rows else [0] * batch_rows
+
     def _check_entries(self, batch: dict) -> int:
         """Start episode 0 if needed; return the batch size after checking it fits the entries."""
         if self._episodes is None:

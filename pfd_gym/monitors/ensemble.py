@@ -42,8 +42,6 @@ class Ensemble(VarianceMonitor):
     """
 
     name = "ensemble"
-    #: the members are other weights: their fingerprints are part of the settings
-    calibration_exempt = ("mode",)
 
     def __init__(self, policy: nn.Module, members: Sequence[nn.Module], reduce: str = "mean",
                  position_dims=POSITION_DIMS):

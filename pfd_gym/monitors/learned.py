@@ -114,13 +114,11 @@ class LearnedDetector(EmbeddingMonitor):
     @torch.no_grad()
     def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
         chunk, e = self.embed(batch, noise)
-        B = e.shape[0]
-        if len(self._index) == B and B > 1:  # one episode per entry (a vector env)
-            index = np.array(self._index, dtype=np.float64)
-            self._index = [i + 1 for i in self._index]
-        else:  # one episode: the rows are its consecutive inferences
-            index = self._index[0] + np.arange(B, dtype=np.float64)
-            self._index[0] += B
+        index = []
+        for entry in self._row_entries(e.shape[0]):
+            index.append(self._index[entry])
+            self._index[entry] += 1
+        index = np.asarray(index, dtype=np.float64)
         return chunk, torch.as_tensor(self.score_features(self._features(e.cpu().numpy(), index)), dtype=torch.float32)
 
     @torch.no_grad()

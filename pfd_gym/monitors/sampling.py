@@ -62,11 +62,9 @@ class Sampling(VarianceMonitor):
 
     def extra_noise(self, z0: torch.Tensor) -> torch.Tensor:
         """Noise of samples 1..K-1, (K-1, B, H, D), from the entries' private generators."""
-        B = z0.shape[0]
-        per_entry = len(self._generators) == B
         rows = []
-        for b in range(B):
-            g = self._generators[b if per_entry else 0]
+        for entry in self._row_entries(z0.shape[0]):
+            g = self._generators[entry]
             rows.append(torch.randn((self.num_samples - 1, *z0.shape[1:]), generator=g, device="cpu"))
         return torch.stack(rows, dim=1).to(device=z0.device, dtype=z0.dtype)
 

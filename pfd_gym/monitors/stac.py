@@ -86,10 +86,8 @@ class STAC(Sampling):
         K, B, H, d = chunks.shape
         dims = None if self.action_dims == "all" else self.position_dims
         samples = chunks.detach().to("cpu", torch.float64)
-        per_entry = len(self._previous) == B and B > 1
         u = torch.zeros(B, dtype=torch.float64)
-        for b in range(B):
-            entry = b if per_entry else 0
+        for b, entry in enumerate(self._row_entries(B)):
             previous = self._previous[entry]
             if previous is not None:
                 u[b] = temporal_mmd(previous, samples[:, b], self.shift, self.gamma, dims)

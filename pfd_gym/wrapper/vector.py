@@ -40,6 +40,11 @@ def with_final_infos(final_info: dict, step_info: dict, mask: np.ndarray, num_en
     return out
 
 
+
+def autoreset_mode(env) -> AutoresetMode:
+    """How the vector env ``env`` resets a finished sub-env (its ``metadata``; gymnasium's default NEXT_STEP)."""
+    return AutoresetMode(env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP))
+
 class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
     """The vector form of :class:`PFDMonitorWrapper`.
 
@@ -106,9 +111,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         self.window_length = window
         self.aggregate = aggregate
         self.threshold = resolve_threshold(threshold, self.monitor, window, aggregate)
-        self.autoreset_mode = self.env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
-        if isinstance(self.autoreset_mode, str):
-            self.autoreset_mode = AutoresetMode(self.autoreset_mode)
+        self.autoreset_mode = autoreset_mode(self.env)
         self.terminate_on_alarm = bool(terminate_on_alarm)
         if self.terminate_on_alarm and self.autoreset_mode == AutoresetMode.NEXT_STEP:
             raise ValueError(

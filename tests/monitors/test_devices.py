@@ -33,7 +33,7 @@ def test_a_default_device_changes_no_draw():
     layer = nn.Linear(6, 5)
     A, B = _draw(layer)
     sampler = Sampling.__new__(Sampling)  # only its noise stream: no policy needed
-    sampler.num_samples, sampler._generators = 3, [episode_generator(1, 0)]
+    sampler.num_samples, sampler._generators, sampler._episodes = 3, [episode_generator(1, 0)], [0]
     z0 = torch.zeros(1, 4, 2)
     noise = sampler.extra_noise(z0)
     torch.set_default_device("meta")  # any tensor made without a device lands where it has no data

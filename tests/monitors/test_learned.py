@@ -2,12 +2,10 @@
 
 import numpy as np
 import pytest
-import torch
-from conftest import _observation, _policy_batch
+from conftest import _observation, _policy_batch, tiny_smolvla_and_preprocessor
 from sklearn.metrics import roc_auc_score
 
 from pfd_gym.monitors import InputRecorder, LearnedDetector, make_monitor
-from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config
 
 TASKS = ("task_a", "task_b", "task_c")
 
@@ -15,10 +13,7 @@ TASKS = ("task_a", "task_b", "task_c")
 @pytest.fixture(scope="module")
 def recorded():
     """A tiny SmolVLA's rollouts of three tasks, 3 inferences each: failures see bright images, successes dark ones."""
-    torch.manual_seed(0)
-    config = tiny_smolvla_config()
-    policy = make_policy_from_config(config)
-    pre, _ = make_processors(config)
+    policy, pre = tiny_smolvla_and_preprocessor()
     recorder = InputRecorder(policy)
     rollouts = []
     for j, task in enumerate(TASKS):

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import _observation, _policy_batch, tiny_smolvla
+from conftest import _observation, _policy_batch, tiny_smolvla_and_preprocessor
 
 from pfd_gym.monitors import STAC, Sampling, make_monitor
 from pfd_gym.scoring import temporal_mmd
@@ -48,10 +48,7 @@ def test_temporal_mmd_refuses_chunks_that_do_not_overlap():
 
 
 def _batches(n, seed=0):
-    policy, _ = tiny_smolvla(1)
-    from pfd_gym.policies import make_processors, tiny_smolvla_config
-
-    pre, _ = make_processors(tiny_smolvla_config())
+    policy, pre = tiny_smolvla_and_preprocessor()
     return policy, [_policy_batch(pre, _observation(1, seed=seed + t)) for t in range(n)]
 
 
