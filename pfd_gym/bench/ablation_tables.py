@@ -155,6 +155,46 @@ def family_table(run: dict) -> str | None:
     return _ablation_table(run, rows, p_label="p(PFD > it)")
 
 
+def learned_table(run: dict) -> str | None:
+    """The learned detector with other inputs: per shift as the other ablations, then its matched AUROC on the mixes."""
+    ablation = run.get("learned_inputs")
+    if not ablation or "learned" not in run.get("methods", {}):
+        return None
+    from .report import average
+
+    main = run["methods"]["learned"]
+    shifts = [s for s in run["shifts"] if s != "none" and s in main["metrics"]]
+    rows = [(f"Learned, {main['spec'].get('inputs')} (main)",
+             {"metrics": main["metrics"], "average": average(main["metrics"], shifts)}, False)]
+    rows += [(f"Learned, {x}", per["learned"], False) for x, per in ablation.items()]
+    table = _ablation_table(run, rows + _control_rows(run.get("controls", {})))
+    mix = (run.get("deployment_mix") or {}).get("methods", {}).get("learned")
+    if not mix:
+        return table
+    names = list(mix["metrics"])
+    lines = ["| inputs | " + " | ".join(f"{n} matched AUROC [95%]" for n in names) + " |",
+             "|" + "---|" * (len(names) + 1),
+             f"| {main['spec'].get('inputs')} (main) | " + " | ".join(with_ci(mix["metrics"][n], "matched_auroc")
+                                                                 for n in names) + " |"]
+    for x, per in ablation.items():
+        rows_mix = per["learned"].get("mix", {})
+        lines.append(f"| {x} | " + " | ".join(with_ci(rows_mix.get(n, {}), "matched_auroc") for n in names) + " |")
+    return table + "\n\nOn the deployment mixes:\n\n" + "\n".join(lines)
+
+
+def folds_table(run: dict) -> str | None:
+    """Which tasks trained the learned detector that scored each held-out task."""
+    folds = run.get("methods", {}).get("learned", {}).get("folds")
+    if not folds:
+        return None
+    lines = ["| held-out task (scored) | trained on | training rollouts (failures) | training inferences "
+             "| rollouts scored |", "|---|---|---|---|---|"]
+    for task, f in folds.items():
+        lines.append(f"| {task} | {', '.join(f['train_tasks'])} | {f['train_rollouts']} ({f['train_failures']}) "
+                     f"| {f['train_inferences']} | {f['scored_rollouts']} |")
+    return "\n".join(lines)
+
+
 def ablation_sections(run: dict, methods: list[str], cfg: dict) -> list[str]:
     """The Markdown of every ablation section a run has (none for a run without them)."""
     note = ("Shifted sets only, on the rollouts of the main tables. Matched AUROC with its 95% bootstrap interval "
@@ -182,6 +222,11 @@ def ablation_sections(run: dict, methods: list[str], cfg: dict) -> list[str]:
          note + " The controls go through each aggregation too.", aggregate_table(run, methods)),
         ("### The perturbation family: low-rank weights (PFD) against activation noise (same rollouts)", family,
          family_table(run)),
+        ("### The learned detector: one held-out task at a time (it needs failure labels)",
+         "Leave one task out (`pfd_gym.bench.crosstask`): every rollout of a task is scored by a detector trained "
+         "on the labelled rollouts of the other tasks only (all sets and shifts), never on its own task's.",
+         folds_table(run)),
+        ("### The learned detector's inputs (same folds, same rollouts)", note, learned_table(run)),
     ]
     out = []
     for heading, intro, table in sections:

@@ -33,6 +33,25 @@ class Ablations:
             out["reduce_ablation"] = self.reduce_ablation(run, main, sigma, shifts)
         if cfg.target_ablation:
             out["target_ablation"] = self.target_ablation(run, main, sigma, shifts)
+        if cfg.learned_inputs and "learned" in main:
+            out["learned_inputs"] = self.learned_inputs(run, main, sigma, shifts)
+        return out
+
+    def learned_inputs(self, run: PolicyRun, main: dict[str, dict], sigma: float, shifts: list[str]) -> dict[str, dict]:
+        """The learned detector with each input set of ``config.learned_inputs``, per shift and on the mixes.
+
+        Same folds (one held-out task at a time), same rollouts; per input set as
+        :meth:`rescore`, plus ``mix``: its metrics on the deployment mixes.
+        """
+        from .relative import RelativeScores
+
+        specs = {(x, "learned"): self.spec(run, "learned", sigma=sigma, inputs=x) for x in self.config.learned_inputs}
+        out = self.rescore(run, main, specs, shifts, f"learned detector's inputs {run.name}")
+        rel = RelativeScores(self, run)
+        for (x, _), spec in specs.items():
+            cal = self.raw_scores(run, spec, "calibration")
+            out[x]["learned"]["mix"] = rel.evaluate(cal, {n: rel.raw(spec, n) for n in rel.mixes},
+                                                    self.config.aggregate, True)
         return out
 
     def k_ablation(self, run: PolicyRun, main: dict[str, dict], sigma: float, methods: list[str],

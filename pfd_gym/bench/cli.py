@@ -73,6 +73,10 @@ def _paths(text: str) -> dict[str, str]:
     return out
 
 
+def _member_lists(text: str) -> dict[str, list[str]]:
+    return {k: [d for d in v.split(":") if d] for k, v in _paths(text).items()}
+
+
 def _part(text: str) -> tuple[int, int]:
     i, _, n = text.partition("/")
     i, n = int(i), int(n)
@@ -98,7 +102,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--strength", type=_strengths, help="e.g. pos=0.5,env=1.0 (default: the env's defaults)")
     p.add_argument("--methods", type=_csv,
                    help=f"subset of {','.join(METHODS)} (the default), and {','.join(OPTIONAL_METHODS)} "
-                        f"when named (activation noise, the second perturbation family)")
+                        f"when named (activation noise, the second perturbation family; STAC; the learned "
+                        f"detector, trained on the other tasks' labelled rollouts; the deep ensemble of the "
+                        f"policy's shipped members)")
+    p.add_argument("--learned-inputs", type=_names,
+                   help="also score the learned detector with these inputs: embedding, embedding+index (its "
+                        "default), embedding+index+pfd ('none' for none)")
+    p.add_argument("--ensemble-members", type=_member_lists, metavar="POLICY=DIR:DIR,...",
+                   help="the ensemble's members of a policy, ':'-separated checkpoint directories (default: the "
+                        "shipped ones, pfd_gym/assets/ensemble/<policy>)")
     p.add_argument("--ref-per-task", type=int)
     p.add_argument("--cal-per-task", type=int)
     p.add_argument("--eval-per-task", type=int)
@@ -171,6 +183,7 @@ _FIELDS = {
     "aggregate": "aggregate", "aggregate_ablation": "aggregate_ablation", "reduce_ablation": "reduce_ablation",
     "target_ablation": "target_ablation", "noise_sigma": "noise_sigma",
     "baseline_variants": "baseline_variants", "deployment_mix": "deployment_mix",
+    "learned_inputs": "learned_inputs", "ensemble_members": "ensemble_members",
 }
 
 

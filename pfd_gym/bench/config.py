@@ -35,11 +35,14 @@ SHIFTED = tuple(s for s in SHIFTS if s != "none")
 #: the default methods (the main tables); every method a config may name is ``ALL_METHODS``
 METHODS = ("pfd", "sampling", "ace", "pca_kmeans", "rnd")
 #: methods scored only when named (``--methods pfd,activation_noise,...``): activation noise, the second
-#: perturbation family (`pfd_gym.monitors.ActivationNoise`), and STAC (`pfd_gym.monitors.STAC`)
-OPTIONAL_METHODS = ("activation_noise", "stac")
+#: perturbation family (`pfd_gym.monitors.ActivationNoise`), STAC (`pfd_gym.monitors.STAC`), the learned
+#: cross-task detector (`pfd_gym.monitors.LearnedDetector`, leave-one-task-out: `pfd_gym.bench.crosstask`;
+#: it needs failure labels) and the deep ensemble (`pfd_gym.monitors.Ensemble`, the policy's shipped members)
+OPTIONAL_METHODS = ("activation_noise", "stac", "learned", "ensemble")
 ALL_METHODS = METHODS + OPTIONAL_METHODS
 METHOD_LABELS = {"pfd": "PFD", "sampling": "Sampling", "ace": "ACE", "pca_kmeans": "PCA-KMeans", "rnd": "RND",
-                 "activation_noise": "ActNoise", "stac": "STAC"}
+                 "activation_noise": "ActNoise", "stac": "STAC", "learned": "Learned",
+                 "ensemble": "Ensemble"}
 #: the methods that draw K samples of a stochastic policy's noise (none applies to a deterministic policy)
 SAMPLING_METHODS = ("sampling", "ace", "stac")
 #: the methods whose u_t is a variance of K chunks, which ``reduce`` applies to (`pfd_gym.monitors.base.VarianceMonitor`)
@@ -135,6 +138,10 @@ class BenchConfig:
     k_ablation: list[int] = field(default_factory=lambda: [2, 3, 4, 5])
     monitor_seed: int = 0
     monitor_options: dict[str, dict] = field(default_factory=dict)  # extra kwargs per method
+    # the deep ensemble's members by policy name (directories or `ensemble_members` names); default: the shipped ones
+    ensemble_members: dict[str, list[str]] = field(default_factory=dict)
+    # the learned detector re-scored with other inputs (pfd_gym.bench.crosstask.INPUTS), e.g. ["embedding+index+pfd"]
+    learned_inputs: list[str] = field(default_factory=list)
     id_seed_base: int = BENCH_ID_SEED_BASE
     eval_seed_base: int = BENCH_EVAL_SEED_BASE
     label_rule: str = "env"
@@ -186,6 +193,10 @@ class BenchConfig:
 
             for value in self.baseline_variants:
                 parse_variant(value)
+        from .crosstask import check_inputs
+
+        for value in self.learned_inputs + [self.monitor_options.get("learned", {}).get("inputs", "embedding")]:
+            check_inputs(value)
         if self.noise_sigma is not None and self.noise_sigma < 0:
             raise ValueError(f"noise_sigma must be >= 0, got {self.noise_sigma}")
         for method in VARIANCE_METHODS:

@@ -216,6 +216,11 @@ def build_monitor(loaded, spec: dict):
     from ..envs import METAWORLD_ACTION_SCALE
 
     kwargs = {k: v for k, v in spec.items() if k != "method"}
+    if spec["method"] == "ensemble":  # the spec names the members (and their fingerprints): load them
+        from ..policies.checkpoints import ensemble_member_dir
+
+        kwargs.pop("member_ids", None)
+        kwargs["members"] = [load_policy(str(ensemble_member_dir(m))).policy for m in kwargs["members"]]
     if spec["method"] == "ace":
         kwargs.setdefault("scale", METAWORLD_ACTION_SCALE)
     return make_monitor(

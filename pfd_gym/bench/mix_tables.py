@@ -56,6 +56,19 @@ def mix_table(run: dict, methods: list[str]) -> str | None:
     return "\n".join(lines)
 
 
+def mix_pvalues(run: dict, methods: list[str]) -> str | None:
+    """Paired bootstrap p-values of "PFD's matched AUROC > X's" on each mix (the paper's U_t of both)."""
+    mix = run.get("deployment_mix")
+    if not mix or not any("pfd_beats" in mix["methods"].get(m, {}) for m in methods):
+        return None
+    names = list(mix["sets"])
+    lines = _lines(["method", *[f"p(PFD > it), {n}" for n in names]])
+    for m in [m for m in methods if "pfd_beats" in mix["methods"].get(m, {})]:
+        beats = mix["methods"][m]["pfd_beats"]
+        lines.append(f"| {METHOD_LABELS.get(m, m)} | " + " | ".join(fmt(beats.get(n)) for n in names) + " |")
+    return "\n".join(lines)
+
+
 def relative_table(run: dict, methods: list[str]) -> str | None:
     """Each method's paper score beside its main baseline-relative score, per shift and mix, with the null range."""
     rel = run.get("baseline_relative")
@@ -163,6 +176,10 @@ def sections(run: dict, methods: list[str]) -> list[str]:
                 "use meets them; the share of shifted rollouts is in each column's heading. *oracle shift* scores "
                 "1 on shifted rollouts and 0 on in-distribution ones: the ceiling of a pure shift detector.", "",
                 t, ""]
+        t = mix_pvalues(run, methods)
+        if t:
+            out += ["One-sided paired bootstrap p-values on the same resampled rollouts (small: PFD's matched AUROC "
+                    "is higher; near 1: the method's is).", "", t, ""]
     t = relative_table(run, methods)
     if t:
         rel = run["baseline_relative"]

@@ -35,6 +35,7 @@ from ..policies.loading import load_policy, policy_fingerprint
 from .ablations import Ablations
 from .config import BenchConfig
 from .controls import Controls
+from .crosstask import is_cross_task
 from .executor import Executor
 from .relative import baseline_relative, deployment_mix
 from .scores import Scores
@@ -155,12 +156,14 @@ class Bench(Scores, SigmaSelection, Ablations, Controls):
             # the controls need only the rollouts' lengths and outcomes: those of PFD's scores
             "controls": {name: {"metrics": per_shift}
                          for name, per_shift in self.controls(run, main["pfd"], shifts).items()},
-            "not_applicable": {m: "deterministic policy: every sample would be the same chunk"
-                               for m in cfg.methods if not self.applicable(run, m)},
+            "not_applicable": {m: self.not_applicable(run, m) for m in cfg.methods if not self.applicable(run, m)},
             "k_ablation": self.k_ablation(run, main, sigma, [m for m in ("pfd", "sampling") if m in methods], shifted),
             "sets": describe_sets(cfg, run),
             "pfd_beats": self.pfd_beats(run, main, shifts),
         }
+        for name, spec in main.items():
+            if is_cross_task(spec):  # which tasks trained the detector that scored each held-out task
+                result["methods"][name]["folds"] = self.cross_task_folds(run, spec)
         if "none" in shifts:  # held-out successes, and the positive control's reference, are the none set's
             for name, spec in main.items():
                 result["methods"][name]["false_alarm"] = self.false_alarm(run, spec)

@@ -103,12 +103,16 @@ class RelativeScores:
             self.bench.executor.run(self.embed_jobs(), f"embed {self.run.name}")
 
     def embeddings(self, name: str) -> list[np.ndarray]:
+        return self.embedding_of(self.members(name))
+
+    def embedding_of(self, members: list) -> list[np.ndarray]:
+        """e_t (T, D) of each set member, from the embedding jobs' files."""
         if self._embeddings is None:
             self._embeddings = {}
             for job in self.embed_jobs():
                 for seed, e in read_pickle(self.bench.root / job.rel).items():
                     self._embeddings[job.params["shard"], int(seed)] = e
-        return [self._embeddings[m.shard.rel, m.seed] for m in self.members(name)]
+        return [self._embeddings[m.shard.rel, m.seed] for m in members]
 
     # ------------------------------------------------------------------ scores
     def relative(self, spec: dict | None, variant: str, names: list[str], raw: dict | None = None) -> dict[str, list]:
@@ -265,6 +269,11 @@ def deployment_mix(bench, run, main: dict[str, dict]) -> dict | None:
     for name, spec in main.items():
         cal = bench.raw_scores(run, spec, "calibration")
         methods[name] = {"metrics": rel.evaluate(cal, {n: rel.raw(spec, n) for n in rel.mixes}, agg, True)}
+    if "pfd" in main:  # paired p-values of "PFD's matched AUROC > X's" on each mix, as pfd_beats per shift
+        ours = {n: rel.raw(main["pfd"], n) for n in rel.mixes}
+        for name, spec in main.items():
+            if name != "pfd":
+                methods[name]["pfd_beats"] = {n: rel.pvalue(ours[n], rel.raw(spec, n), n, agg, agg) for n in rel.mixes}
     controls = rel.length_and_oracle(rel.mixes)
     controls["null"] = rel.null_ranges(None, rel.mixes, bench.config.null_draws)
     return {"sets": rel.describe(rel.mixes), "methods": methods, "controls": controls}

@@ -17,16 +17,21 @@ import numpy as np
 
 from ..files import read_json
 from .config import SAMPLING_METHODS
+from .crosstask import DEFAULT_INPUTS, CrossTask, is_cross_task
 from .executor import Job
 from .sets import PolicyRun
 from .store import digest, safe
 
 
-class Scores:
-    """Monitor specs, the jobs that fit and score them, and the metrics of their raw scores (a part of `Bench`)."""
+class Scores(CrossTask):
+    """Monitor specs, the jobs that fit and score them, and the metrics of their raw scores (a part of `Bench`).
+
+    The learned detector is fitted and scored one held-out task at a time (`pfd_gym.bench.crosstask`),
+    not by fit and score jobs; `ensure_scores` and `raw_scores` take its spec as any other's.
+    """
 
     def spec(self, run: PolicyRun, method: str, k: int | None = None, sigma: float | None = None,
-             reduce: str | None = None, targets: str | None = None) -> dict:
+             reduce: str | None = None, targets: str | None = None, inputs: str | None = None) -> dict:
         cfg = self.config
         k = cfg.num_variants if k is None else k
         extra = dict(cfg.monitor_options.get(method, {}))
@@ -36,6 +41,8 @@ class Scores:
             del extra["reduce"]
         if targets is not None:
             extra["targets"] = targets
+        if inputs is not None:
+            extra["inputs"] = inputs
         if extra.get("targets") in ("auto", "preset"):  # the default, as for reduce
             del extra["targets"]
         if method == "pfd":
@@ -49,10 +56,37 @@ class Scores:
                     "seed": cfg.monitor_seed, **extra}
         if method in SAMPLING_METHODS:
             return {"method": method, "num_samples": k, "seed": cfg.monitor_seed, **extra}
+        if method == "ensemble":
+            from ..policies.checkpoints import checkpoint_digest, ensemble_member_dir
+
+            members = self.ensemble_members(run)
+            return {"method": method, "members": members, **extra,  # the ids: a retrained member gets new files
+                    "member_ids": [checkpoint_digest(ensemble_member_dir(m)) for m in members]}
+        if method == "learned":
+            out = {"method": method, "split": "task", "inputs": extra.pop("inputs", DEFAULT_INPUTS),
+                   "seed": cfg.monitor_seed, **extra}
+            if out["inputs"].endswith("+pfd"):
+                out["pfd"] = self.spec(run, "pfd", sigma=sigma)
+            return out
         return {"method": method, "seed": cfg.monitor_seed, **extra}
 
+    def ensemble_members(self, run: PolicyRun) -> list[str]:
+        from ..policies.checkpoints import ensemble_members
+
+        return list(self.config.ensemble_members.get(run.name, ensemble_members(run.name)))
+
+    def not_applicable(self, run: PolicyRun, method: str) -> str | None:
+        """Why ``method`` is not scored on ``run``'s policy (None: it is)."""
+        if method in SAMPLING_METHODS and not run.stochastic:
+            return "deterministic policy: every sample would be the same chunk"
+        if method == "learned" and len(run.tasks) < 2:
+            return "one task: the learned detector is trained on other tasks than the one it scores"
+        if method == "ensemble" and not self.ensemble_members(run):
+            return "no ensemble members: none shipped for this policy and none in the config's ensemble_members"
+        return None
+
     def applicable(self, run: PolicyRun, method: str) -> bool:
-        return run.stochastic or method not in SAMPLING_METHODS
+        return self.not_applicable(run, method) is None
 
     def fit_job(self, run: PolicyRun, spec: dict) -> Job:
         by_shard: dict[str, dict] = {}
@@ -71,6 +105,8 @@ class Scores:
     def needs_fit(self, spec: dict) -> bool:
         from ..monitors import MONITORS
 
+        if is_cross_task(spec):
+            return False
         return MONITORS[spec["method"]].needs_reference({k: v for k, v in spec.items() if k != "method"})
 
     def score_jobs(self, run: PolicyRun, spec: dict, set_names: list[str]) -> list[Job]:
@@ -80,6 +116,8 @@ class Scores:
         their own (the baselines of `pfd_gym.bench.relative` are fitted on them),
         so that the other jobs stay what they were.
         """
+        if is_cross_task(spec):
+            return []
         fit = self.fit_job(run, spec).rel if self.needs_fit(spec) else None
         reference = {m.seed for m in run.sets["reference"]}
         shards = {m.shard.rel: m.shard for name in set_names for m in run.sets[name]}
@@ -101,9 +139,14 @@ class Scores:
         self.executor.run(fits, f"fit {run.name}")
         jobs = [j for s in specs for j in self.score_jobs(run, s, set_names)]
         self.executor.run(jobs, desc)
+        for spec in specs:
+            if is_cross_task(spec):
+                self.ensure_cross_task(run, spec)
 
     def raw_scores(self, run: PolicyRun, spec: dict, set_name: str) -> list[np.ndarray]:
         """The raw u_t trace of every member of a set, in the set's order."""
+        if is_cross_task(spec):
+            return self.cross_task_scores(run, spec, set_name)
         names = [set_name]
         lookup: dict[tuple[str, int], list[float]] = {}
         for job in self.score_jobs(run, spec, names):

@@ -55,7 +55,8 @@ class LearnedDetector(EmbeddingMonitor):
     def _start_entry(self, index: int, episode: int) -> None:
         self._index[index] = 0
 
-    def _features(self, e: np.ndarray, index: np.ndarray) -> np.ndarray:
+    def features(self, e: np.ndarray, index: np.ndarray) -> np.ndarray:
+        """The model's inputs of inferences with embeddings ``e`` (N, D) at inference indices ``index`` (N,)."""
         e = np.asarray(e, dtype=np.float64)
         return np.concatenate([e, np.log1p(index)[:, None]], axis=1) if self.use_index else e
 
@@ -75,21 +76,42 @@ class LearnedDetector(EmbeddingMonitor):
         unlabelled = [i for i, r in enumerate(train) if r.success is None]
         if unlabelled:
             raise ValueError(f"the learned detector needs each rollout's outcome; rollouts {unlabelled} have none")
-        outcomes = {bool(r.success) for r in train}
+        embeddings = [np.concatenate([self.embed(b, z)[1].cpu().numpy() for b, z in r.batches()]) for r in train]
+        tasks = [str(r.meta["task"]) for r in train if "task" in r.meta]
+        return self.fit_embedded(embeddings, [bool(r.success) for r in train], tasks)
+
+    def fit_embedded(self, embeddings, successes, tasks=(), extra=None) -> "LearnedDetector":
+        """Fit on rollouts already embedded: one (T, D) array of e_t per rollout and its outcome.
+
+        What ``fit`` does after embedding, for callers that hold the embeddings (`pfd_gym.bench`
+        reads them from its embedding files); ``tasks`` are the rollouts' tasks, recorded in
+        ``train_tasks_``, and none may be held out. ``extra``: per rollout a (T, k) array of
+        further inputs per inference (e.g. another monitor's log u_t), appended to `features`; a
+        detector fitted with them scores only through `score_features` (``predict`` has no such
+        inputs to give it).
+        """
+        if len(embeddings) != len(successes):
+            raise ValueError(f"{len(embeddings)} embedded rollouts but {len(successes)} outcomes")
+        leaked = sorted(set(map(str, tasks)) & set(self.heldout_tasks))
+        if leaked:
+            raise ValueError(f"rollouts of the held-out tasks {leaked} were given to fit_embedded; leave them out")
+        outcomes = {bool(s) for s in successes}
         if outcomes != {True, False}:
             raise ValueError(
                 "the learned detector needs failed and successful rollouts to train on (outside the held-out "
                 f"tasks), got only {'successes' if True in outcomes else 'failures' if outcomes else 'nothing'}"
             )
-        rows, labels = [], []
-        for rollout in train:
-            e = np.concatenate([self.embed(b, z)[1].cpu().numpy() for b, z in rollout.batches()])
-            rows.append(self._features(e, np.arange(len(e), dtype=np.float64)))
-            labels.append(np.full(len(e), 0.0 if rollout.success else 1.0))
+        rows = [self.features(e, np.arange(len(e), dtype=np.float64)) for e in embeddings]
+        self.extra_inputs_ = 0
+        if extra is not None:
+            extra = [np.asarray(x, dtype=np.float64).reshape(len(e), -1) for x, e in zip(extra, embeddings)]
+            self.extra_inputs_ = int(extra[0].shape[1]) if extra else 0
+            rows = [np.concatenate([r, x], axis=1) for r, x in zip(rows, extra)]
+        labels = [np.full(len(e), 0.0 if ok else 1.0) for e, ok in zip(embeddings, successes)]
         x, y = torch.as_tensor(np.concatenate(rows)), torch.as_tensor(np.concatenate(labels))
         with one_thread():
             self._fit(x, y)
-        self.train_tasks_ = sorted({str(r.meta.get("task")) for r in train if "task" in r.meta})
+        self.train_tasks_ = sorted(set(map(str, tasks)))
         self._fitted_on_policy()
         return self
 
@@ -113,13 +135,16 @@ class LearnedDetector(EmbeddingMonitor):
     # ---- score
     @torch.no_grad()
     def predict_prepared(self, batch: dict, noise: torch.Tensor | None = None):
+        if getattr(self, "extra_inputs_", 0):
+            raise ValueError(f"this detector was fitted with {self.extra_inputs_} extra inputs per inference, "
+                             "which predict cannot give it; score with score_features(features(e, index) + extra)")
         chunk, e = self.embed(batch, noise)
         index = []
         for entry in self._row_entries(e.shape[0]):
             index.append(self._index[entry])
             self._index[entry] += 1
         index = np.asarray(index, dtype=np.float64)
-        return chunk, torch.as_tensor(self.score_features(self._features(e.cpu().numpy(), index)), dtype=torch.float32)
+        return chunk, torch.as_tensor(self.score_features(self.features(e.cpu().numpy(), index)), dtype=torch.float32)
 
     @torch.no_grad()
     def score_features(self, features: np.ndarray) -> np.ndarray:

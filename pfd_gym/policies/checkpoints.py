@@ -36,6 +36,8 @@ CHECKPOINTS_DIR = Path(__file__).resolve().parents[1] / "assets" / "checkpoints"
 #: What a checkpoint stores instead of the absolute path of the tiny SmolVLM
 #: (other shipped backbones: ``pfd_gym/assets/<dir>``, see `vlm_reference`).
 VLM_PLACEHOLDER = vlm_reference(TINY_VLM_DIR)
+#: Where the deep-ensemble members live: ``<policy>/seed_<S>/`` (experiments/ensemble)
+ENSEMBLE_DIR = Path(__file__).resolve().parents[1] / "assets" / "ensemble"
 TRAINING_RECORD = "training.json"
 _MODEL_FILE = "model.safetensors"
 _DTYPE_KEY = "pfd_gym_weights_dtype"
@@ -46,6 +48,41 @@ def list_reference_policies() -> list[str]:
     if not CHECKPOINTS_DIR.is_dir():
         return []
     return sorted(p.name for p in CHECKPOINTS_DIR.iterdir() if (p / "config.json").is_file())
+
+
+def ensemble_members(name: str) -> list[str]:
+    """The shipped deep-ensemble members of reference policy ``name`` (``"<name>/seed_<S>"``, by seed); [] if none."""
+    root = ENSEMBLE_DIR / str(name)
+    if not root.is_dir():
+        return []
+    found = [p for p in root.iterdir() if p.name.startswith("seed_") and (p / "config.json").is_file()]
+    return [f"{name}/{p.name}" for p in sorted(found, key=lambda p: int(p.name.split("_", 1)[1]))]
+
+
+def ensemble_member_dir(member: str | Path) -> Path:
+    """The directory of a member named by `ensemble_members` (or ``member`` itself if it is a checkpoint directory)."""
+    path = Path(member)
+    if (path / "config.json").is_file():
+        return path
+    path = ENSEMBLE_DIR / str(member)
+    if not (path / "config.json").is_file():
+        shipped = [m for d in sorted(ENSEMBLE_DIR.iterdir()) if d.is_dir() for m in ensemble_members(d.name)] \
+            if ENSEMBLE_DIR.is_dir() else []
+        raise ValueError(f"unknown ensemble member {str(member)!r}; shipped: {', '.join(shipped) or '(none)'}, "
+                         f"or a checkpoint directory")
+    return path
+
+
+def checkpoint_digest(path: str | Path) -> str:
+    """A digest of a checkpoint directory's files (names and bytes), not of where it lies."""
+    import hashlib
+
+    h = hashlib.sha1()
+    for f in sorted(Path(path).iterdir()):
+        if f.is_file():
+            h.update(f.name.encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
 
 
 def reference_policy_dir(name: str | Path) -> Path:

@@ -84,6 +84,26 @@ def test_what_it_cannot_train_on_is_refused_with_what_to_do(recorded):
         LearnedDetector(policy, epochs=2, heldout_tasks=["task_c"]).fit(untagged)
 
 
+def test_fit_embedded_is_fit_after_embedding_and_refuses_held_out_rollouts(recorded):
+    policy, rollouts = recorded
+    detector = LearnedDetector(policy, epochs=20, heldout_tasks=["task_c"]).fit(rollouts)
+    train = [r for r in rollouts if r.meta["task"] != "task_c"]
+    e = [np.concatenate([detector.embed(b, z)[1].numpy() for b, z in r.batches()]) for r in train]
+    again = LearnedDetector(policy, epochs=20, heldout_tasks=["task_c"]).fit_embedded(
+        e, [r.success for r in train], [r.meta["task"] for r in train])
+    x = detector.features(e[0], np.arange(len(e[0]), dtype=np.float64))
+    np.testing.assert_array_equal(detector.score_features(x), again.score_features(x))
+    with pytest.raises(ValueError, match="held-out tasks \\['task_c'\\]"):
+        LearnedDetector(policy, epochs=2, heldout_tasks=["task_c"]).fit_embedded(e, [r.success for r in train],
+                                                                                  ["task_c"] * len(e))
+    extra = LearnedDetector(policy, epochs=2).fit_embedded(e, [r.success for r in train],
+                                                          extra=[np.ones((len(a), 1)) for a in e])
+    assert extra.extra_inputs_ == 1 and extra.score_features(np.concatenate([x, np.ones((len(x), 1))], 1)).shape == (3,)
+    extra.reset(seed=0, num_entries=1)
+    with pytest.raises(ValueError, match="1 extra inputs"):
+        extra.predict_prepared(*next(train[0].batches()))
+
+
 @pytest.mark.parametrize("prog", ["lerobot-eval", "lerobot-rollout"])
 def test_the_lerobot_commands_refuse_it_and_say_where_it_works(prog, capsys):
     from lerobot_env_pfd_gym.options import parse_monitor_args, split_monitor_args

@@ -95,3 +95,23 @@ def test_checkpoints_load_offline_in_fresh_process(tmp_path):
         assert res["dtypes"] == ["torch.float32"]
         assert all(-1.5 < a < 1.5 for a in res["first"])
     assert {out[n]["type"] for n in EXPECTED} == {n.split("_")[0] for n in EXPECTED}
+
+
+def test_the_shipped_ensemble_members_are_listed_by_seed_small_and_machine_independent():
+    from pfd_gym.policies.checkpoints import ENSEMBLE_DIR, checkpoint_digest, ensemble_member_dir, ensemble_members
+
+    members = ensemble_members("smolvla_mw4")
+    assert members[0] == "smolvla_mw4/seed_1001"
+    seeds = [int(m.rsplit("_", 1)[1]) for m in members]
+    assert seeds == sorted(seeds) and ensemble_members("act_mw4") == []
+    for m in members:
+        path = ensemble_member_dir(m)
+        assert path == ENSEMBLE_DIR / m and sum(f.stat().st_size for f in path.iterdir()) < MAX_BYTES
+        for f in [path / "config.json", *path.glob("policy_*.json")]:
+            text = f.read_text()
+            assert str(Path.home()) + "/" not in text and "/work/" not in text and "/tmp/" not in text, f
+        assert json.loads((path / "training.json").read_text())["command"]
+    assert ensemble_member_dir(ensemble_member_dir(members[0])) == ENSEMBLE_DIR / members[0]  # a directory as it is
+    assert len({checkpoint_digest(ensemble_member_dir(m)) for m in members}) == len(members)
+    with pytest.raises(ValueError, match="unknown ensemble member 'smolvla_mw4/seed_7'; shipped: smolvla_mw4/seed_1001"):
+        ensemble_member_dir("smolvla_mw4/seed_7")
