@@ -17,6 +17,7 @@ from a config written here, nothing downloaded).
     python benchmarks/bench_overhead.py --memory-only   # the memory columns, no timing
     python benchmarks/bench_overhead.py --critical-path --only full --ks 5   # sync against async
     python benchmarks/bench_overhead.py --sharable --ks 2,5,8   # how much the perturbed variants could reuse
+    python benchmarks/bench_overhead.py --methods --only tiny   # every monitor of make_monitor at K = 5
 
 Ratios are measured in one run, interleaved, median of ``--repeats`` calls.
 
@@ -157,6 +158,80 @@ def bench(kind: str, repeats: int, tmp: str) -> list[str]:
             f"| {med['sequential'] / base:.2f}x | {med['batched'] / med['sequential']:.2f} "
             f"| {param_bytes / 2**20:.1f} | {extra / 2**20:.2f} | {100 * extra / param_bytes:.1f}% |"
         )
+        print(rows[-1], flush=True)
+    return rows
+
+
+#: every monitor make_monitor builds, in the order of docs/benchmark.md's comparison table
+METHOD_NAMES = ("pfd", "activation_noise", "sampling", "ace", "stac", "pca_kmeans", "rnd", "learned", "ensemble")
+
+
+def _fitted(name: str, policy, batch, noise, k: int, members: list):
+    """Monitor ``name`` at K = ``k`` (the ensemble: ``k - 1`` members), fitted where it must be on a few
+    recorded inferences of ``batch`` (its cost per inference does not depend on what it learned)."""
+    from pfd_gym.monitors import InputRecorder, ReferenceSet, make_monitor
+
+    kwargs = {"num_variants": k} if name not in ("pca_kmeans", "rnd", "learned", "ensemble") else {}
+    if name == "ace":
+        kwargs.update(scale=1.0, positions="absolute")
+    if name == "ensemble":
+        kwargs["members"] = members
+    if name == "stac":  # these configs execute the whole chunk (n_action_steps = chunk_size): half of it overlaps
+        kwargs["shift"] = policy.config.chunk_size // 2
+    if name == "pca_kmeans":
+        kwargs["n_clusters"] = 2
+    monitor = make_monitor(name, policy, **kwargs)
+    if type(monitor).needs_reference(kwargs):
+        recorder = InputRecorder(policy)
+        rollouts = []
+        for r in range(4):
+            recorder.reset(seed=r)
+            for t in range(3):
+                b = dict(batch)
+                b["observation.state"] = batch["observation.state"] + 0.1 * (r + t)
+                recorder.predict(b, noise=noise)
+            rollouts.append(recorder.finish(success=r % 2 == 0 or name != "learned"))  # it needs failures
+        monitor.fit(rollouts if name == "learned" else ReferenceSet(rollouts))
+    return monitor
+
+
+def methods(kind: str, k: int, repeats: int, tmp: str) -> list[str]:
+    """Each monitor's time per inference against the unmonitored policy's (interleaved), and what it holds."""
+    policy, batch, noise = build(kind, tmp)
+    param_bytes = sum(p.numel() * p.element_size() for p in policy.parameters())
+    members = []
+    for seed in range(1, k):  # the ensemble's other trainings: random weights of the same config
+        torch.manual_seed(seed)
+        members.append(make_policy_from_config(policy.config).eval())
+    rows = []
+    monitors = {}
+    for name in METHOD_NAMES:
+        for _ in range(2):  # the first build makes this batch layout's first-call allocations (as held_bytes)
+            monitors.pop(name, None)
+            before = allocated_bytes()
+            monitor = _fitted(name, policy, batch, noise, k, members if name == "ensemble" else [])
+            monitor.reset()
+            monitor.predict(dict(batch), noise=noise)
+            held = allocated_bytes() - before
+            monitors[name] = (monitor, held)
+            del monitor
+        if name == "ensemble":  # the members were built before: their weights are what it holds
+            monitors[name] = (monitors[name][0],
+                              held + sum(p.numel() * p.element_size() for m in members for p in m.parameters()))
+    policy.predict_action_chunk(dict(batch), noise=noise)
+    times = {"base": [], **{name: [] for name in monitors}}
+    for _ in range(repeats):  # interleaved so that machine noise hits every monitor alike
+        times["base"] += timed(lambda: policy.predict_action_chunk(dict(batch), noise=noise), 1)
+        for name, (m, _) in monitors.items():
+            if name == "stac":
+                m.reset()  # STAC compares with the previous inference: the same work at every call but the first
+                m.predict(dict(batch), noise=noise)
+            times[name] += timed(lambda: m.predict(dict(batch), noise=noise), 1)
+    base = statistics.median(times["base"])
+    for name, (m, held) in monitors.items():
+        med = statistics.median(times[name])
+        rows.append(f"| {kind} | {name} | {k} | {base * 1e3:.1f} | {med * 1e3:.1f} | {med / base:.2f}x "
+                    f"| {param_bytes / 2**20:.1f} | {held / 2**20:.2f} | {100 * held / param_bytes:.1f}% |")
         print(rows[-1], flush=True)
     return rows
 
@@ -339,6 +414,9 @@ def main() -> None:
                         help="async settings to time, comma-separated: async (the defaults: max_pending=1, the "
                              "worker pauses while the caller computes), async-nice19 (no pausing, worker at nice 19), "
                              "async-free (no pausing, same priority), async-wait (max_pending=0)")
+    parser.add_argument("--methods", action="store_true",
+                        help="every monitor of make_monitor at K = --ks (default 5): time per inference against the "
+                             "unmonitored policy's, and the memory it holds")
     parser.add_argument("--sharable", action="store_true",
                         help="the share of a monitored inference identical in all perturbed variants (upper bound "
                              "on reusing it; see sharable())")
@@ -358,6 +436,15 @@ def main() -> None:
                 repeats = args.repeats or (5 if kind == "tiny" else 2)
                 critical_path(kind, ks, repeats, args.inferences, args.period, args.fps, tmp,
                               [v.strip() for v in args.variants.split(",") if v.strip()], args.device)
+        return
+    if args.methods:
+        k = _ks(args.ks)[-1] if args.ks != "2-8" else 5
+        print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
+        print("| model | monitor | K | unmonitored ms | monitored ms | monitored / unmonitored | params MiB "
+              "| held MiB (allocator) | held / params |\n|---|---|---|---|---|---|---|---|---|", flush=True)
+        with tempfile.TemporaryDirectory() as tmp:
+            for kind in kinds:
+                methods(kind, k, args.repeats or (20 if kind == "tiny" else 3), tmp)
         return
     if args.sharable:
         print(f"torch {torch.__version__}, {torch.get_num_threads()} threads, CPU")
