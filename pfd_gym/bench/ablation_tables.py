@@ -160,25 +160,18 @@ def learned_table(run: dict) -> str | None:
     ablation = run.get("learned_inputs")
     if not ablation or "learned" not in run.get("methods", {}):
         return None
-    from .report import average
-
-    main = run["methods"]["learned"]
-    shifts = [s for s in run["shifts"] if s != "none" and s in main["metrics"]]
-    rows = [(f"Learned, {main['spec'].get('inputs')} (main)",
-             {"metrics": main["metrics"], "average": average(main["metrics"], shifts)}, False)]
-    rows += [(f"Learned, {x}", per["learned"], False) for x, per in ablation.items()]
+    rows = [(f"Learned, {x}" + _main(per["learned"]), per["learned"], False) for x, per in ablation.items()]
     table = _ablation_table(run, rows + _control_rows(run.get("controls", {})))
     mix = (run.get("deployment_mix") or {}).get("methods", {}).get("learned")
     if not mix:
         return table
     names = list(mix["metrics"])
     lines = ["| inputs | " + " | ".join(f"{n} matched AUROC [95%]" for n in names) + " |",
-             "|" + "---|" * (len(names) + 1),
-             f"| {main['spec'].get('inputs')} (main) | " + " | ".join(with_ci(mix["metrics"][n], "matched_auroc")
-                                                                 for n in names) + " |"]
+             "|" + "---|" * (len(names) + 1)]
     for x, per in ablation.items():
         rows_mix = per["learned"].get("mix", {})
-        lines.append(f"| {x} | " + " | ".join(with_ci(rows_mix.get(n, {}), "matched_auroc") for n in names) + " |")
+        lines.append(f"| {x}{_main(per['learned'])} | "
+                     + " | ".join(with_ci(rows_mix.get(n, {}), "matched_auroc") for n in names) + " |")
     return table + "\n\nOn the deployment mixes:\n\n" + "\n".join(lines)
 
 
@@ -188,10 +181,10 @@ def folds_table(run: dict) -> str | None:
     if not folds:
         return None
     lines = ["| held-out task (scored) | trained on | training rollouts (failures) | training inferences "
-             "| rollouts scored |", "|---|---|---|---|---|"]
+             "| training AUROC (in-sample, per inference) | rollouts scored |", "|---|---|---|---|---|---|"]
     for task, f in folds.items():
         lines.append(f"| {task} | {', '.join(f['train_tasks'])} | {f['train_rollouts']} ({f['train_failures']}) "
-                     f"| {f['train_inferences']} | {f['scored_rollouts']} |")
+                     f"| {f['train_inferences']} | {fmt(f.get('train_auroc'))} | {f['scored_rollouts']} |")
     return "\n".join(lines)
 
 

@@ -40,12 +40,13 @@ class Ablations:
     def learned_inputs(self, run: PolicyRun, main: dict[str, dict], sigma: float, shifts: list[str]) -> dict[str, dict]:
         """The learned detector with each input set of ``config.learned_inputs``, per shift and on the mixes.
 
-        Same folds (one held-out task at a time), same rollouts; per input set as
-        :meth:`rescore`, plus ``mix``: its metrics on the deployment mixes.
+        Same folds (one held-out task at a time), same rollouts; per input set (the main
+        table's first) as :meth:`rescore`, plus ``mix``: its metrics on the deployment mixes.
         """
         from .relative import RelativeScores
 
-        specs = {(x, "learned"): self.spec(run, "learned", sigma=sigma, inputs=x) for x in self.config.learned_inputs}
+        inputs = dict.fromkeys([main["learned"]["inputs"], *self.config.learned_inputs])  # the main row first
+        specs = {(x, "learned"): self.spec(run, "learned", sigma=sigma, inputs=x) for x in inputs}
         out = self.rescore(run, main, specs, shifts, f"learned detector's inputs {run.name}")
         rel = RelativeScores(self, run)
         for (x, _), spec in specs.items():

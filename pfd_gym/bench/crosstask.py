@@ -13,12 +13,15 @@ The inputs are the policy's embedding e_t as the embedding jobs store it (what P
 read, the detector's own ``embed``), optionally the inference index, and optionally PFD's log u_t
 on the same inference (``inputs``: ``embedding``, ``embedding+index``, the monitor's default, or
 ``embedding+index+pfd``, which only the bench can give it).  One file per spec holds every
-rollout's u_t, fitted and scored in the bench's process (a few seconds per fold).
+rollout's u_t, fitted and scored in the bench's process (a few seconds per fold).  Beside each fold's sizes it stores ``train_auroc``, the AUROC of its
+own training inferences (in-sample, seen tasks): a detector that cannot fit them is broken; one that
+fits them and fails on the held-out task does not transfer.
 """
 
 from __future__ import annotations
 
 import numpy as np
+from sklearn.metrics import roc_auc_score
 
 from ..files import read_json, write_json
 from .store import digest, safe
@@ -100,7 +103,13 @@ class CrossTask:
                 if extra is not None:
                     x = np.concatenate([x, extra[i]], axis=1)
                 scores[f"{members[i].shard.rel}|{members[i].seed}"] = [float(v) for v in detector.score_features(x)]
+            # the fit's own check: can it tell its training inferences apart (seen tasks, in-sample)?
+            fitted = np.concatenate([detector.score_features(np.concatenate(
+                [detector.features(e[i], np.arange(len(e[i]), dtype=np.float64))]
+                + ([extra[i]] if extra is not None else []), axis=1)) for i in train])
+            failed = np.concatenate([np.full(len(e[i]), not members[i].success) for i in train])
             folds[task] = {"train_tasks": detector.train_tasks_, "train_rollouts": len(train),
+                           "train_auroc": float(roc_auc_score(failed, fitted)),
                            "train_failures": int(sum(not members[i].success for i in train)),
                            "train_inferences": int(sum(len(e[i]) for i in train)), "scored_rollouts": len(test)}
         write_json(path, {"params": params, "folds": folds, "scores": scores})

@@ -88,6 +88,15 @@ def test_the_bench_scores_are_the_monitors_own_fit_and_predict_on_the_held_out_t
         r.meta["task"] = TASKS[1]
     policy = load_policy(run.name).policy
     detector = LearnedDetector(policy, heldout_tasks=[held], seed=config.monitor_seed).fit(train)
+    fitted, failed = [], []
+    for r in train:  # the fold's in-sample check, as stored
+        detector.reset(seed=r.seed, num_entries=1)
+        fitted += [float(x) for b, z in r.batches() for x in detector.predict_prepared(b, z)[1]]
+        failed += [not r.success] * len(r.inferences)
+    from sklearn.metrics import roc_auc_score
+
+    stored_fold = results["policies"][KEY]["methods"]["learned"]["folds"][held]
+    assert stored_fold["train_auroc"] == pytest.approx(roc_auc_score(failed, fitted), abs=1e-6)
     for name, m, rollout in _rollouts(bench, run, lambda m: m.shard.task == held):
         detector.reset(seed=rollout.seed, num_entries=1)
         ours = np.concatenate([detector.predict_prepared(b, z)[1].numpy() for b, z in rollout.batches()])
@@ -152,12 +161,17 @@ def test_the_mix_carries_paired_p_values_against_pfd_and_the_report_every_part(p
     assert "pfd_beats" not in mix["pfd"]
     assert set(run["pfd_beats"]) == {"learned", "ensemble"}
     ablation = run["learned_inputs"]
-    assert set(ablation) == {"embedding", "embedding+index+pfd"}
+    assert list(ablation) == ["embedding+index", "embedding", "embedding+index+pfd"]  # the main inputs first
+    assert ablation["embedding+index"]["learned"]["pvalue_vs_main"] is None
+    main_row = ablation["embedding+index"]["learned"]["metrics"]
+    assert set(main_row) == {"pos", "env", "obj"}  # shifted sets only, as every ablation
+    assert all(main_row[s] == run["methods"]["learned"]["metrics"][s] for s in main_row)
     assert ablation["embedding+index+pfd"]["learned"]["spec"]["pfd"] == run["methods"]["pfd"]["spec"]
     assert set(ablation["embedding"]["learned"]["mix"]) == set(run["deployment_mix"]["sets"])
     text = markdown(results)
     for piece in ("| Learned |", "| Ensemble |", "p(PFD > it), none+all", "held-out task (scored)",
-                  "| Learned, embedding+index+pfd |", "| embedding+index (main) |"):
+                  "| Learned, embedding+index+pfd |", "| embedding+index (main) |",
+                  "| Learned, embedding+index (main) |"):
         assert piece in text, piece
 
 
