@@ -165,7 +165,8 @@ def test_the_mix_carries_paired_p_values_against_pfd_and_the_report_every_part(p
     assert ablation["embedding+index"]["learned"]["pvalue_vs_main"] is None
     main_row = ablation["embedding+index"]["learned"]["metrics"]
     assert set(main_row) == {"pos", "env", "obj"}  # shifted sets only, as every ablation
-    assert all(main_row[s] == run["methods"]["learned"]["metrics"][s] for s in main_row)
+    same = json.dumps({s: run["methods"]["learned"]["metrics"][s] for s in main_row}, sort_keys=True)
+    assert json.dumps(main_row, sort_keys=True) == same  # as text, so that NaN equals NaN
     assert ablation["embedding+index+pfd"]["learned"]["spec"]["pfd"] == run["methods"]["pfd"]["spec"]
     assert set(ablation["embedding"]["learned"]["mix"]) == set(run["deployment_mix"]["sets"])
     text = markdown(results)
