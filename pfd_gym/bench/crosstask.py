@@ -13,9 +13,10 @@ The inputs are the policy's embedding e_t as the embedding jobs store it (what P
 read, the detector's own ``embed``), optionally the inference index, and optionally PFD's log u_t
 on the same inference (``inputs``: ``embedding``, ``embedding+index``, the monitor's default, or
 ``embedding+index+pfd``, which only the bench can give it).  One file per spec holds every
-rollout's u_t, fitted and scored in the bench's process (a few seconds per fold).  Beside each fold's sizes it stores ``train_auroc``, the AUROC of its
-own training inferences (in-sample, seen tasks): a detector that cannot fit them is broken; one that
-fits them and fails on the held-out task does not transfer.
+rollout's u_t, fitted and scored in the bench's process (a few seconds per fold).  Beside each
+fold's sizes it stores ``train_auroc``, the AUROC of its own training inferences (in-sample, seen
+tasks): a detector that cannot fit them is broken; one that fits them and fails on the held-out task
+does not transfer.
 """
 
 from __future__ import annotations
