@@ -99,15 +99,17 @@ class CrossTask:
             detector.fit_embedded([e[i] for i in train], [bool(members[i].success) for i in train],
                                   [members[i].shard.task for i in train],
                                   None if extra is None else [extra[i] for i in train])
-            for i in test:
+
+            def u_of(i, detector=detector):
                 x = detector.features(e[i], np.arange(len(e[i]), dtype=np.float64))
                 if extra is not None:
                     x = np.concatenate([x, extra[i]], axis=1)
-                scores[f"{members[i].shard.rel}|{members[i].seed}"] = [float(v) for v in detector.score_features(x)]
+                return detector.score_features(x)
+
+            for i in test:
+                scores[f"{members[i].shard.rel}|{members[i].seed}"] = [float(v) for v in u_of(i)]
             # the fit's own check: can it tell its training inferences apart (seen tasks, in-sample)?
-            fitted = np.concatenate([detector.score_features(np.concatenate(
-                [detector.features(e[i], np.arange(len(e[i]), dtype=np.float64))]
-                + ([extra[i]] if extra is not None else []), axis=1)) for i in train])
+            fitted = np.concatenate([u_of(i) for i in train])
             failed = np.concatenate([np.full(len(e[i]), not members[i].success) for i in train])
             folds[task] = {"train_tasks": detector.train_tasks_, "train_rollouts": len(train),
                            "train_auroc": float(roc_auc_score(failed, fitted)),
