@@ -59,13 +59,18 @@ def ensemble_members(name: str) -> list[str]:
     return [f"{name}/{p.name}" for p in sorted(found, key=lambda p: int(p.name.split("_", 1)[1]))]
 
 
+def _checkpoint_dir(name: str | Path, root: Path) -> Path | None:
+    """``name`` itself if it is a checkpoint directory, else ``root / name`` if that is one, else None."""
+    for path in (Path(name), root / str(name)):
+        if (path / "config.json").is_file():
+            return path
+    return None
+
+
 def ensemble_member_dir(member: str | Path) -> Path:
     """The directory of a member named by `ensemble_members` (or ``member`` itself if it is a checkpoint directory)."""
-    path = Path(member)
-    if (path / "config.json").is_file():
-        return path
-    path = ENSEMBLE_DIR / str(member)
-    if not (path / "config.json").is_file():
+    path = _checkpoint_dir(member, ENSEMBLE_DIR)
+    if path is None:
         shipped = [m for d in sorted(ENSEMBLE_DIR.iterdir()) if d.is_dir() for m in ensemble_members(d.name)] \
             if ENSEMBLE_DIR.is_dir() else []
         raise ValueError(f"unknown ensemble member {str(member)!r}; shipped: {', '.join(shipped) or '(none)'}, "
@@ -87,11 +92,8 @@ def checkpoint_digest(path: str | Path) -> str:
 
 def reference_policy_dir(name: str | Path) -> Path:
     """The directory of shipped checkpoint `name` (or `name` itself if it is a checkpoint directory)."""
-    path = Path(name)
-    if (path / "config.json").is_file():
-        return path
-    path = CHECKPOINTS_DIR / str(name)
-    if not (path / "config.json").is_file():
+    path = _checkpoint_dir(name, CHECKPOINTS_DIR)
+    if path is None:
         valid = ", ".join(list_reference_policies()) or "(none shipped)"
         raise ValueError(f"unknown reference policy {name!r}; valid names: {valid}")
     return path
