@@ -10,8 +10,9 @@
 #
 # Runs at the lowest priority (nice 19 and its session's autogroup), 2 torch threads.
 # Logs: $HOME_DIR/train.log and $HOME_DIR/record.log. Exports: $HOME_DIR/export/seed_<S>.
+# A seed already shipped (pfd_gym/assets/ensemble/smolvla_mw4/seed_<S>/training.json) is skipped.
 # Settings (environment variables): SEEDS (default "1001 1002 1003 1004"), DATA, HOME_DIR,
-# STEPS, SAVE_FREQ, PY.
+# SHIPPED, STEPS, SAVE_FREQ, PY.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
@@ -19,11 +20,26 @@ PY=${PY:-.venv/bin/python}
 DATA=${DATA:-$HOME/.cache/pfd_gym/datasets/mw4}
 HOME_DIR=${HOME_DIR:-$HOME/.cache/pfd_gym/train/ensemble_mw4}
 SEEDS=${SEEDS:-1001 1002 1003 1004}
+SHIPPED=${SHIPPED:-pfd_gym/assets/ensemble/smolvla_mw4}
 STEPS=${STEPS:-9000}
 SAVE_FREQ=${SAVE_FREQ:-500}   # a checkpoint every few minutes
 
 source experiments/background.sh
 background_start "$HOME_DIR/lock" "$HOME_DIR/train.log"
+
+# the members still to train: neither shipped nor exported under HOME_DIR
+todo=()
+for seed in $SEEDS; do
+    if [ -f "$SHIPPED/seed_$seed/training.json" ]; then
+        log "seed $seed: shipped in $SHIPPED, skipped"
+    elif [ ! -f "$HOME_DIR/export/seed_$seed/training.json" ]; then
+        todo+=("$seed")
+    fi
+done
+if [ ${#todo[@]} -eq 0 ]; then
+    log "every member of '$SEEDS' is shipped or exported"
+    exit 0
+fi
 
 # 1. the shipped member's demonstrations (pfd-record writes meta/pfd_gym_record.json when done)
 if [ ! -f "$DATA/meta/pfd_gym_record.json" ]; then
@@ -33,10 +49,9 @@ if [ ! -f "$DATA/meta/pfd_gym_record.json" ]; then
 fi
 
 # 2. each member: resume when its run has a checkpoint, else start afresh; export when done
-for seed in $SEEDS; do
+for seed in "${todo[@]}"; do
     run=$HOME_DIR/run/seed_$seed
     export_dir=$HOME_DIR/export/seed_$seed
-    [ -f "$export_dir/training.json" ] && continue
     step=0
     if [ -f "$run/checkpoints/last/training_state/training_step.json" ]; then
         step=$("$PY" -c 'import json,sys; print(json.load(open(sys.argv[1]))["step"])' \
