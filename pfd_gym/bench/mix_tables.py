@@ -69,6 +69,19 @@ def mix_pvalues(run: dict, methods: list[str]) -> str | None:
     return "\n".join(lines)
 
 
+def leaders_table(run: dict) -> str | None:
+    """The best method against the runner-up on each shifted set and mix, with the paired p-value."""
+    rows = (run.get("deployment_mix") or {}).get("leaders")
+    if not rows:
+        return None
+    lines = _lines(["set", "best (matched AUROC)", "runner-up (matched AUROC)", "p(best > runner-up)"])
+    for n, r in rows.items():
+        (first, a), (second, b) = zip((r["first"], r["second"]), r["matched_auroc"])
+        lines.append(f"| {n} | {METHOD_LABELS.get(first, first)} ({fmt(a)}) | {METHOD_LABELS.get(second, second)} "
+                     f"({fmt(b)}) | {fmt(r['p'])} |")
+    return "\n".join(lines)
+
+
 def relative_table(run: dict, methods: list[str]) -> str | None:
     """Each method's paper score beside its main baseline-relative score, per shift and mix, with the null range."""
     rel = run.get("baseline_relative")
@@ -180,6 +193,10 @@ def sections(run: dict, methods: list[str]) -> list[str]:
         if t:
             out += ["One-sided paired bootstrap p-values on the same resampled rollouts (small: PFD's matched AUROC "
                     "is higher; near 1: the method's is).", "", t, ""]
+        t = leaders_table(run)
+        if t:
+            out += ["The best method against the runner-up on each set (the paper's U_t of both; one-sided paired "
+                    "bootstrap on the same rollouts, small: the lead is beyond sampling error).", "", t, ""]
     t = relative_table(run, methods)
     if t:
         rel = run["baseline_relative"]

@@ -276,7 +276,33 @@ def deployment_mix(bench, run, main: dict[str, dict]) -> dict | None:
                 methods[name]["pfd_beats"] = {n: rel.pvalue(ours[n], rel.raw(spec, n), n, agg, agg) for n in rel.mixes}
     controls = rel.length_and_oracle(rel.mixes)
     controls["null"] = rel.null_ranges(None, rel.mixes, bench.config.null_draws)
-    return {"sets": rel.describe(rel.mixes), "methods": methods, "controls": controls}
+    names = [s for s in rel.shifts if s != "none"] + rel.mixes
+    return {"sets": rel.describe(rel.mixes), "methods": methods, "controls": controls,
+            "leaders": leaders(rel, main, names, agg)}
+
+
+def leaders(rel: RelativeScores, main: dict[str, dict], names: list[str], aggregate: str) -> dict[str, dict]:
+    """Per shifted set and mix: the two methods of the highest matched AUROC and p(first > second).
+
+    Whether the best alarm is ahead of the runner-up or within its sampling
+    error, on the same rollouts (one-sided paired bootstrap, the paper's U_t
+    of both; a method whose matched AUROC is undefined is left out).
+    """
+    from ..evaluation import windowed
+    from ..metrics import matched_auroc
+
+    out = {}
+    for n in names:
+        failed, groups, _ = rel.labels(n)
+        est = {name: matched_auroc(windowed(rel.raw(spec, n), rel.cfg.window, aggregate), failed, groups,
+                                   window=None) for name, spec in main.items()}
+        ranked = sorted((m for m in est if not np.isnan(est[m])), key=lambda m: -est[m])
+        if len(ranked) < 2:
+            continue
+        first, second = ranked[:2]
+        out[n] = {"first": first, "second": second, "matched_auroc": [est[first], est[second]],
+                  "p": rel.pvalue(rel.raw(main[first], n), rel.raw(main[second], n), n, aggregate, aggregate)}
+    return out
 
 
 def baseline_relative(bench, run, main: dict[str, dict], variants: list[str]) -> dict | None:

@@ -901,6 +901,32 @@ def test_the_mix_pools_the_none_set_with_each_shift_and_carries_the_oracle_and_t
     assert mix["controls"]["length"]["none+all"]["matched_auroc"] == pytest.approx(0.5, abs=0.26)
 
 
+def test_the_leader_of_each_set_is_the_best_matched_auroc_with_its_paired_p_value_against_the_runner_up(mini):
+    from pfd_gym.bench.mix_tables import leaders_table
+    from pfd_gym.bench.relative import RelativeScores
+    from pfd_gym.evaluation import windowed
+    from pfd_gym.metrics import matched_auroc, paired_bootstrap_pvalue
+
+    config, root, results = mini
+    run_results = results["policies"][KEY]
+    mix = run_results["deployment_mix"]
+    assert list(mix["leaders"]) == ["pos", "env", "obj", "none+pos", "none+env", "none+obj", "none+all"]
+    bench = _bench(config, root)
+    rel = RelativeScores(bench, bench.runs[0])
+    for n, row in mix["leaders"].items():
+        metrics = {m: (run_results["methods"][m]["metrics"] if "+" not in n else mix["methods"][m]["metrics"])[n]
+                   for m in mix["methods"]}
+        best = sorted(metrics, key=lambda m: -metrics[m]["matched_auroc"])
+        assert [row["first"], row["second"]] == best[:2]
+        assert row["matched_auroc"] == pytest.approx([metrics[m]["matched_auroc"] for m in best[:2]])
+        failed, groups, _ = rel.labels(n)
+        a, b = (windowed(rel.raw(run_results["methods"][m]["spec"], n), config.window, config.aggregate) for m in best[:2])
+        assert row["p"] == paired_bootstrap_pvalue(lambda u, f, g: matched_auroc(u, f, g, window=None), a, b, failed,
+                                                   groups, n_boot=config.n_boot, seed=0)
+    table = leaders_table(run_results)
+    assert table.count("\n") == 1 + len(mix["leaders"]) and "| none+all |" in table
+
+
 def test_the_baseline_is_fitted_on_the_reference_set_only(mini):
     from pfd_gym.bench.relative import RelativeScores
 
