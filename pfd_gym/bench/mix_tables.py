@@ -76,9 +76,9 @@ def leaders_table(run: dict) -> str | None:
         return None
     lines = _lines(["set", "best (matched AUROC)", "runner-up (matched AUROC)", "p(best > runner-up)"])
     for n, r in rows.items():
-        (first, a), (second, b) = zip((r["first"], r["second"]), r["matched_auroc"])
-        lines.append(f"| {n} | {METHOD_LABELS.get(first, first)} ({fmt(a)}) | {METHOD_LABELS.get(second, second)} "
-                     f"({fmt(b)}) | {fmt(r['p'])} |")
+        a, b = r["matched_auroc"]
+        first, second = METHOD_LABELS.get(r["first"], r["first"]), METHOD_LABELS.get(r["second"], r["second"])
+        lines.append(f"| {n} | {first} ({fmt(a)}) | {second} ({fmt(b)}) | {fmt(r['p'])} |")
     return "\n".join(lines)
 
 
