@@ -44,6 +44,7 @@ import tempfile
 import time
 
 import torch
+from tqdm.auto import tqdm
 
 from pfd_gym import PFD
 from pfd_gym.memory import allocated_bytes
@@ -205,7 +206,9 @@ def methods(kind: str, k: int, repeats: int, tmp: str) -> list[str]:
         members.append(make_policy_from_config(policy.config).eval())
     rows = []
     monitors = {}
-    for name in METHOD_NAMES:
+    # the rows need every monitor's interleaved times, so they print at the end; at full size the
+    # fits and calls take most of an hour on CPU, hence the progress bars (stderr)
+    for name in tqdm(METHOD_NAMES, desc=f"{kind}: fit", unit="monitor"):
         for _ in range(2):  # the first build makes this batch layout's first-call allocations (as held_bytes)
             monitors.pop(name, None)
             before = allocated_bytes()
@@ -220,7 +223,7 @@ def methods(kind: str, k: int, repeats: int, tmp: str) -> list[str]:
                               held + sum(p.numel() * p.element_size() for m in members for p in m.parameters()))
     policy.predict_action_chunk(dict(batch), noise=noise)
     times = {"base": [], **{name: [] for name in monitors}}
-    for _ in range(repeats):  # interleaved so that machine noise hits every monitor alike
+    for _ in tqdm(range(repeats), desc=f"{kind}: interleaved calls", unit="round"):  # machine noise hits all alike
         times["base"] += timed(lambda: policy.predict_action_chunk(dict(batch), noise=noise), 1)
         for name, (m, _) in monitors.items():
             if name == "stac":
