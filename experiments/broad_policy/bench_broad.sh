@@ -12,16 +12,20 @@
 # 2. the success table on mw10 (10 episodes per task and shift);
 # 3. the same benchmark with Sampling and ACE added (reuses stage 1's recordings and scores);
 # 4. all 100 evaluation seeds per task, every method (smolvla_mw4's set sizes);
-# 5. pfd-choose-sigma on it (docs/sigma.md), as for smolvla_mw4.
+# 5. pfd-choose-sigma on it (docs/sigma.md), as for smolvla_mw4;
+# 6. issue 24's measurement: stage 1's sets, methods and sigma with the baseline-relative scores
+#    (every variant of the full configuration) and the deployment mix, in its own output directory
+#    (the reference sets' baselines and the mix's tables; docs/results/baseline_relative.md).
 # Measured on the 2 cores with nothing beside it (docs/results/broad_policy.md): stage 1 took 1 h 26 min.
 # Runs at the lowest priority (nice 19, also its session's autogroup). Log: $OUT/bench_broad.log.
-# Settings (environment variables): OUT, BENCH_OUT, WORKERS, STAGES (e.g. "2 3").
+# Settings (environment variables): OUT, BENCH_OUT, RELATIVE_OUT, WORKERS, STAGES (e.g. "2 3").
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 BIN=${BIN:-.venv/bin}
 OUT=${OUT:-$HOME/.cache/pfd_gym/broad}
 BENCH_OUT=${BENCH_OUT:-$HOME/.cache/pfd_gym/bench/smolvla_mw10_on_mw4}
+RELATIVE_OUT=${RELATIVE_OUT:-$HOME/.cache/pfd_gym/bench/smolvla_mw10_relative}
 WORKERS=${WORKERS:-2}
 STAGES=${STAGES:-"1 2 3 4 5"}
 source experiments/background.sh
@@ -52,4 +56,8 @@ case " $STAGES " in *" 4 "*)
 case " $STAGES " in *" 5 "*)
     run "$BIN/pfd-choose-sigma" --policy smolvla_mw10 --suite mw4 --grid 0.02,0.05,0.1,0.2,0.5,1,2,5 \
         --episodes 80 --workers "$WORKERS" --out "$OUT/sigma_rule"
+;; esac
+case " $STAGES " in *" 6 "*)
+    run "$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --sigma 0.1 --out "$RELATIVE_OUT" \
+        --workers "$WORKERS" --eval-per-task 50 --methods pfd,pca_kmeans,rnd
 ;; esac

@@ -14,6 +14,15 @@ from .options import MonitorConfig
 from .session import MonitorSession
 
 
+def config_tasks(env_cfg) -> list[str]:
+    """The task names an env config evaluates, where it names them (``--env.type=metaworld_shift``); else []."""
+    from .env_config import MetaWorldShiftEnvConfig, _tasks
+
+    if isinstance(env_cfg, MetaWorldShiftEnvConfig):
+        return [task for tasks in _tasks(env_cfg.task).values() for task in tasks]
+    return []
+
+
 def _eval_modules():
     import lerobot.scripts.lerobot_eval as module
 
@@ -49,6 +58,7 @@ def install_hooks(cfg: MonitorConfig) -> MonitorSession:
                     "--monitor needs --env.max_parallel_tasks=1 (tasks run one after another; "
                     "eval.batch_size > 1 still runs each task's episodes in parallel)"
                 )
+            session.evaluated_tasks = config_tasks(eval_cfg.env)
             _original(eval_cfg)
             from .report import write
 

@@ -12,8 +12,8 @@ import draccus
 class MonitorConfig:
     """Settings of ``--monitor``; each is given as ``--monitor.<name>=<value>``."""
 
-    # Monitors to run, comma-separated: pfd, sampling, ace, pca_kmeans, rnd, activation_noise, stac. Several
-    # score the same episodes.
+    # Monitors to run, comma-separated: pfd, sampling, ace, pca_kmeans, rnd, activation_noise, stac, ensemble,
+    # learned. Several score the same episodes.
     type: str = "pfd"
     # PFD's perturbation scale (default: the policy type's preset).
     sigma: float | None = None
@@ -44,6 +44,18 @@ class MonitorConfig:
     reference: str | None = None
     # Write this run's successful episodes as a reference set (reference.pt) into this directory.
     record_reference: str | None = None
+    # The ensemble's members, comma-separated: other trainings of the policy, as checkpoint directories or
+    # shipped names (smolvla_mw4/seed_1002; pfd_gym.policies.checkpoints.ensemble_members). Default: the members
+    # shipped for --policy.path when it is a shipped reference policy (smolvla_mw4 has four).
+    members: str | None = None
+    # Directory of a labelled set (labelled.pt: successful and failed episodes, each with its task) that the
+    # learned detector trains on; the tasks this run evaluates are left out of its training (SAFE's protocol).
+    labelled: str | None = None
+    # Write every episode of this run, success or failure, with its task, as a labelled set (labelled.pt)
+    # into this directory.
+    record_labelled: str | None = None
+    # Tasks the learned detector must not train on besides the ones this run evaluates, comma-separated.
+    heldout_tasks: str | None = None
     # End an episode at its first alarm (one monitor and a threshold).
     terminate_on_alarm: bool = False
     # Score off the critical path (--monitor.async=true): the executed chunk comes back at the unmonitored
@@ -62,7 +74,24 @@ class MonitorConfig:
 
     @property
     def names(self) -> list[str]:
-        return [n.strip() for n in self.type.split(",") if n.strip()]
+        return _split(self.type)
+
+    @property
+    def records_inputs(self) -> str | None:
+        """The option that keeps every episode's inputs to score after the episodes, if one is given."""
+        return "record_reference" if self.record_reference else "record_labelled" if self.record_labelled else None
+
+    @property
+    def member_list(self) -> list[str]:
+        return _split(self.members)
+
+    @property
+    def heldout_list(self) -> list[str]:
+        return _split(self.heldout_tasks)
+
+
+def _split(value: str | None) -> list[str]:
+    return [n.strip() for n in (value or "").split(",") if n.strip()]
 
 
 #: option names that are not field names: `async` is a Python keyword
@@ -99,15 +128,9 @@ def split_monitor_args(argv: list[str]) -> tuple[list[str] | None, list[str]]:
     return (mine if found else None), rest
 
 
-#: monitors the lerobot commands cannot build, and what to do instead
-NOT_FROM_THE_COMMAND_LINE = {
-    "learned": "it trains on failed and successful rollouts of other tasks, which {prog}'s reference set "
-               "(successful episodes only) cannot give; fit it in Python "
-               "(pfd_gym.monitors.LearnedDetector(policy, heldout_tasks=[...]).fit(rollouts)) and use it with the "
-               "Gymnasium wrapper",
-    "ensemble": "it needs its members (other trainings of the policy), which {prog} has no option for; build it "
-                "in Python (pfd_gym.monitors.Ensemble(policy, members)) and use it with the Gymnasium wrapper",
-}
+def _refuse(prog: str, message: str) -> None:
+    sys.stderr.write(f"{prog}: error: {message}\n")
+    sys.exit(2)
 
 
 def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorConfig:
@@ -121,21 +144,30 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
             f"choose from {', '.join(MONITORS)}\n"
         )
         sys.exit(2)
-    offline = [n for n in cfg.names if n in NOT_FROM_THE_COMMAND_LINE]
-    if offline:
-        name = offline[0]
-        sys.stderr.write(f"{prog}: error: --monitor {name}: {NOT_FROM_THE_COMMAND_LINE[name].format(prog=prog)}\n")
-        sys.exit(2)
+    if cfg.members and "ensemble" not in cfg.names:
+        _refuse(prog, f"--monitor.members is the ensemble's option; --monitor={cfg.type} has no ensemble")
+    if (cfg.labelled or cfg.heldout_tasks) and "learned" not in cfg.names:
+        option = "labelled" if cfg.labelled else "heldout_tasks"
+        _refuse(prog, f"--monitor.{option} is the learned detector's option; --monitor={cfg.type} has no learned")
+    if "learned" in cfg.names:
+        if not cfg.labelled:
+            _refuse(prog, "--monitor learned trains on failed and successful episodes of other tasks: give "
+                          "--monitor.labelled=<dir> (make one with --monitor.record_labelled=<dir>, e.g. "
+                          "lerobot-eval on other tasks of the suite; every episode is kept with its outcome)")
+        if cfg.baseline:
+            _refuse(prog, "--monitor.baseline fits on the reference set's successes, which the learned detector "
+                          "cannot train on; run learned without --monitor.baseline (its u_t is already P(failure))")
     single_only = [o for o, v in (("calibration", cfg.calibration), ("threshold", cfg.threshold is not None),
                                   ("calibrate", cfg.calibrate),
                                   ("terminate_on_alarm", cfg.terminate_on_alarm)) if v]
     if single_only and len(cfg.names) > 1:
         sys.stderr.write(f"{prog}: error: --monitor.{single_only[0]} works with one monitor, got {cfg.type}\n")
         sys.exit(2)
-    if cfg.asynchronous and (len(cfg.names) > 1 or cfg.record_reference):
+    if cfg.asynchronous and (len(cfg.names) > 1 or cfg.records_inputs):
         sys.stderr.write(
             f"{prog}: error: --monitor.async scores one monitor while the episodes run; with several "
-            "monitors or --monitor.record_reference the scores are computed after the episodes anyway\n"
+            f"monitors or --monitor.{cfg.records_inputs or 'record_reference'} the scores are computed after the "
+            "episodes anyway\n"
         )
         sys.exit(2)
     if cfg.asynchronous and cfg.names[0] not in ("pfd", "sampling", "ace", "activation_noise", "stac"):
@@ -156,11 +188,12 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
     if cfg.calibration and cfg.threshold is not None:
         sys.stderr.write(f"{prog}: error: give --monitor.calibration=<file> or --monitor.threshold=<float>, not both\n")
         sys.exit(2)
-    if cfg.terminate_on_alarm and cfg.record_reference:
+    if cfg.terminate_on_alarm and cfg.records_inputs:
+        what = "reference" if cfg.record_reference else "labelled"
         sys.stderr.write(
-            f"{prog}: error: --monitor.terminate_on_alarm cannot act with --monitor.record_reference: recording a "
-            "reference set runs the episodes with a recorder and scores them afterwards, so no alarm is known while "
-            "they run; record the reference set in a run without terminate_on_alarm\n"
+            f"{prog}: error: --monitor.terminate_on_alarm cannot act with --monitor.{cfg.records_inputs}: recording a "
+            f"{what} set runs the episodes with a recorder and scores them afterwards, so no alarm is known while "
+            f"they run; record the {what} set in a run without terminate_on_alarm\n"
         )
         sys.exit(2)
     if cfg.terminate_on_alarm and not cfg.calibration and cfg.threshold is None:

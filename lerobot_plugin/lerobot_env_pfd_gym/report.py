@@ -4,7 +4,8 @@ Traces file ``monitor_traces.json``::
 
     {"format": "pfd-gym monitor traces v1", "window": 5,
      "thresholds": {"pfd": 0.012 | null},
-     "episodes": [{"task_group": "mw4", "task_id": 0, "episode_ix": 0, "seed": 1000, "success": true,
+     "episodes": [{"task_group": "mw4", "task_id": 0, "task": "drawer-open-v3", "episode_ix": 0, "seed": 1000,
+                   "success": true,
                    "monitors": {"pfd": {"raw": [u_1, ...], "score": [U_1, ...], "max_score": U_max,
                                         "first_alarm": 3 | null}},
                    "recording": {"root": ".../recordings/mw4_0/env_0", "episode_index": 0, "frames": 31,
@@ -66,6 +67,8 @@ def write(session: MonitorSession, output_dir: str | Path) -> dict:
         thresholds[name] = record.threshold
     if cfg.record_reference:
         session.reference_set().save(Path(cfg.record_reference) / "reference.pt")
+    if cfg.record_labelled:
+        session.save_labelled_set(cfg.record_labelled)
 
     settings = session.settings()
     by_task, by_group = defaultdict(list), defaultdict(list)
@@ -91,7 +94,8 @@ def write(session: MonitorSession, output_dir: str | Path) -> dict:
         "thresholds": thresholds,
         "episodes": [
             {
-                "task_group": e.task_group, "task_id": e.task_id, "episode_ix": e.episode_ix, "seed": e.seed,
+                "task_group": e.task_group, "task_id": e.task_id, "task": e.task, "episode_ix": e.episode_ix,
+                "seed": e.seed,
                 "success": e.success,
                 "monitors": {name: _trace(e.raw[name], cfg, thresholds[name]) for name in cfg.names},
                 **({"recording": e.dataset} if e.dataset is not None else {}),

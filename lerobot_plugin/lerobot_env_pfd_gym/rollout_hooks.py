@@ -62,10 +62,12 @@ def check_options(mcfg: MonitorConfig) -> None:
     """What lerobot-rollout cannot do with the --monitor options (lerobot-eval can)."""
     if len(mcfg.names) != 1:
         _refuse(f"--monitor under lerobot-rollout scores one monitor while the robot runs, got {mcfg.type}")
-    if mcfg.record_reference:
+    if mcfg.records_inputs:
+        what = "reference" if mcfg.record_reference else "labelled"
         _refuse(
-            "--monitor.record_reference needs the episodes' inputs after the episodes, which lerobot-rollout does not "
-            "keep; record the reference set with lerobot-eval --monitor.record_reference=<dir> on the same checkpoint"
+            f"--monitor.{mcfg.records_inputs} needs the episodes' inputs after the episodes, which lerobot-rollout "
+            f"does not keep; record the {what} set with lerobot-eval --monitor.{mcfg.records_inputs}=<dir> on the "
+            "same checkpoint"
         )
     if mcfg.calibrate and mcfg.terminate_on_alarm:
         _refuse(
@@ -391,6 +393,8 @@ def install_rollout_hooks(mcfg: MonitorConfig) -> RolloutMonitor:
 
         def build_rollout_context(cfg, *args, _original=original_build, **kwargs):
             check_rollout_config(cfg)
+            task = getattr(getattr(cfg, "robot", None), "task", None)  # --robot.type=metaworld names its task
+            monitor.session.evaluated_tasks = [task] if isinstance(task, str) else []
             real = context_module.LeRobotDataset
             context_module.LeRobotDataset = DatasetFactory(real, monitor.extra_features())
             try:

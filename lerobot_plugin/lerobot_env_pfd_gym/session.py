@@ -13,9 +13,13 @@ import torch
 from pfd_gym import files
 from pfd_gym.calibration import CalibrationRecord, settings_for
 from pfd_gym.monitors import InputRecorder, ReferenceSet, make_monitor, score_rollouts
+from pfd_gym.monitors.reference import load_rollouts, save_rollouts
 from pfd_gym.wrapper import PFDMonitorVectorWrapper
 
 from .options import MonitorConfig
+
+#: the file of a labelled set in its directory (--monitor.labelled / --monitor.record_labelled)
+LABELLED_FILE = "labelled.pt"
 
 
 @dataclass
@@ -27,6 +31,8 @@ class Episode:
     episode_ix: int
     seed: int | None
     success: bool
+    #: the env's name of the task (Meta-World's ``task``, e.g. ``drawer-open-v3``), else ``<group>/<id>``
+    task: str = ""
     raw: dict[str, list[float]] = field(default_factory=dict)
     recording: Any = None
     #: where --eval.recording=true saved it: root, episode_index, frames, end_reason, first_alarm_frame
@@ -99,6 +105,9 @@ class MonitorSession:
         self.inference: dict | None = None
         #: dataset roots --eval.recording=true created in this run (a later batch appends to them)
         self.recorded_roots: set[str] = set()
+        #: the tasks this run evaluates, where its env or robot config names them: the learned detector
+        #: never trains on them (a task met that it trained on is refused in `check_task`)
+        self.evaluated_tasks: list[str] = []
 
     # ---- monitors
     def options(self, name: str) -> dict[str, Any]:
@@ -113,19 +122,31 @@ class MonitorSession:
             "pca_kmeans": {"n_components": c.n_components, "n_clusters": c.n_clusters, "seed": c.seed},
             "rnd": {"epochs": c.rnd_epochs, "seed": c.seed},
             "activation_noise": {"sigma": c.noise_sigma, "num_variants": c.num_variants, "seed": c.seed},
+            "ensemble": {},
+            "learned": {"seed": c.seed, "heldout_tasks": self.heldout_tasks()},
         }[name]
 
+    def heldout_tasks(self) -> list[str]:
+        """The tasks the learned detector must not train on: --monitor.heldout_tasks and the evaluated ones."""
+        return sorted(set(self.cfg.heldout_list) | set(self.evaluated_tasks))
+
     def build(self, name: str, policy, preprocessor=None, postprocessor=None):
+        params = self.options(name)
+        if name == "ensemble":
+            params["members"] = load_members(self.cfg.member_list, policy)
         return make_monitor(
             name, policy, preprocessor=preprocessor, postprocessor=postprocessor, baseline=self.cfg.baseline or None,
-            **self.options(name)
+            **params
         )
 
     def monitors(self, policy, preprocessor=None, postprocessor=None) -> dict[str, Any]:
         if self._monitors is None:
             self._policy = policy
             self._monitors = {name: self.build(name, policy, preprocessor, postprocessor) for name in self.cfg.names}
-            needing = [m for m in self._monitors.values() if m.requires_reference]
+            labelled = [m for m in self._monitors.values() if getattr(m, "needs_failure_labels", False)]
+            if labelled:
+                self.fit_labelled(labelled)
+            needing = [m for m in self._monitors.values() if m.requires_reference and m not in labelled]
             if needing:
                 if not self.cfg.reference:
                     raise ValueError(
@@ -146,16 +167,43 @@ class MonitorSession:
                 self.threshold = float(self.cfg.threshold)
         return self._monitors
 
+    def fit_labelled(self, monitors) -> None:
+        """Fit the learned detector on --monitor.labelled's episodes of the tasks not held out."""
+        path = Path(self.cfg.labelled) / LABELLED_FILE
+        if not path.is_file():
+            raise FileNotFoundError(f"--monitor.labelled={self.cfg.labelled}: no {LABELLED_FILE} there; make one "
+                                    f"with lerobot-eval --monitor.record_labelled=<dir> on other tasks")
+        rollouts = load_rollouts(path)
+        for m in monitors:
+            try:
+                m.fit(rollouts)
+            except ValueError as err:
+                tasks = sorted({str(r.meta.get("task")) for r in rollouts})
+                raise ValueError(f"--monitor.labelled={self.cfg.labelled}: {err} (its tasks: {', '.join(tasks)}; "
+                                 f"held out: {', '.join(m.heldout_tasks) or 'none'})") from None
+
+    def check_task(self, task: str) -> None:
+        """Refuse to score a task the learned detector trained on: SAFE's split is never crossed."""
+        for m in (self._monitors or {}).values():
+            if task in getattr(m, "train_tasks_", ()):
+                raise ValueError(
+                    f"--monitor learned trained on episodes of {task!r} (--monitor.labelled={self.cfg.labelled}), "
+                    f"which this run evaluates; it scores tasks it did not train on: give "
+                    f"--monitor.heldout_tasks={task} or a labelled set of other tasks"
+                )
+
     @property
     def online(self) -> bool:
         """One monitor scores while the episode runs; several score the recorded inputs afterwards."""
-        return len(self.cfg.names) == 1 and not self.cfg.record_reference
+        return len(self.cfg.names) == 1 and not self.cfg.records_inputs
 
     # ---- rollouts
     def run_rollout(self, original_rollout, env, policy, seeds=None, **kwargs):
         if self.cfg.terminate_on_alarm:
             check_can_end_episodes(env)
         monitors = self.monitors(policy, kwargs.get("preprocessor"), kwargs.get("postprocessor"))
+        task = env_task_name(env) or f"{self.task[0]}/{self.task[1]}"
+        self.check_task(task)
         monitor = next(iter(monitors.values())) if self.online else InputRecorder(policy)
         wrapped = EpisodeCollector(
             env,
@@ -190,6 +238,7 @@ class MonitorSession:
                 episode_ix=start + i,
                 seed=None if seeds is None else int(seeds[i]),
                 success=bool(success[i]),
+                task=task,
             )
             if recording is not None:
                 episode.dataset = recording.saved.get(i)
@@ -198,6 +247,7 @@ class MonitorSession:
             else:
                 inputs = first["recording"]
                 inputs.success, inputs.seed = episode.success, episode.seed
+                inputs.meta["task"] = task
                 episode.recording = inputs
                 scored = recording.raw.get(i) if recording is not None else None  # the dataset's columns
                 for name, m in monitors.items():
@@ -212,6 +262,8 @@ class MonitorSession:
     def calibration_settings(self, monitor) -> dict:
         """What a threshold of ``monitor`` depends on in this run: its settings, the window, the engine."""
         settings = settings_for(monitor, self.cfg.window, self.cfg.aggregate)
+        if getattr(monitor, "train_tasks_", None) is not None:  # the learned detector: a threshold is of one fit
+            settings["train_tasks"] = list(monitor.train_tasks_)
         return settings if self.inference is None else {**settings, "inference": dict(self.inference)}
 
     def settings(self) -> dict[str, dict]:
@@ -219,6 +271,62 @@ class MonitorSession:
 
     def reference_set(self) -> ReferenceSet:
         return ReferenceSet([e.recording for e in self.episodes if e.success and e.recording is not None])
+
+    def save_labelled_set(self, directory: str | Path) -> Path:
+        """Every recorded episode, success or failure, with its task: what the learned detector trains on."""
+        return save_rollouts([e.recording for e in self.episodes if e.recording is not None],
+                             Path(directory) / LABELLED_FILE)
+
+
+def env_task_name(env) -> str | None:
+    """The task's name as the env holds it (``task``: pfd-gym's and lerobot's Meta-World), else None."""
+    try:
+        names = env.get_attr("task")
+    except AttributeError:
+        return None
+    return names[0] if names and isinstance(names[0], str) else None
+
+
+def shipped_policy_name(policy) -> str | None:
+    """The shipped reference policy that ``policy`` was loaded from (lerobot keeps ``config.pretrained_path``)."""
+    from pfd_gym.policies.checkpoints import list_reference_policies, reference_policy_dir
+
+    path = getattr(policy.config, "pretrained_path", None)
+    if not path:
+        return None
+    path = Path(path).resolve()
+    return next((n for n in list_reference_policies() if reference_policy_dir(n).resolve() == path), None)
+
+
+def load_members(names: list[str], policy) -> list:
+    """The ensemble's members (checkpoint directories or shipped names), on the policy's device, in eval mode.
+
+    Without names: the members shipped for the reference policy ``policy`` was loaded from.
+    """
+    from pfd_gym.policies.checkpoints import (
+        ensemble_member_dir,
+        ensemble_members,
+        list_reference_policies,
+        load_reference_policy,
+    )
+
+    if not names:
+        shipped = shipped_policy_name(policy)
+        names = ensemble_members(shipped) if shipped else []
+        if not names:
+            have = [n for n in list_reference_policies() if ensemble_members(n)]
+            raise ValueError(
+                "--monitor ensemble needs its members, other trainings of the policy: give "
+                "--monitor.members=<checkpoint dir>,<checkpoint dir> (or shipped names such as "
+                f"{ensemble_members(have[0])[0] if have else 'smolvla_mw4/seed_1002'}); members are shipped for "
+                f"--policy.path={' or '.join(have) or '(none)'}"
+                + ("" if shipped is None else f", not for {shipped}")
+            )
+    device = next(policy.parameters()).device
+    # Building a model draws its initial weights from the global generators, which the policy then draws its
+    # noise from: load the members without touching them, or the monitored run would act otherwise.
+    with torch.random.fork_rng(devices=[device] if device.type == "cuda" else []):
+        return [load_reference_policy(ensemble_member_dir(n), device=str(device))[0] for n in names]
 
 
 def check_engine(record: CalibrationRecord, inference: dict | None, path) -> None:

@@ -127,6 +127,12 @@ def make_monitor(
                 "the action and state normalisation): make_monitor('ace', policy, preprocessor=..., "
                 "postprocessor=..., scale=..., integrate=True), or pass action_stats= and state_stats="
             )
+    if name == "ensemble" and "members" not in params:
+        raise ValueError(
+            "the ensemble needs its members, other trainings of the policy: make_monitor('ensemble', policy, "
+            "members=[...]) with loaded policies (the shipped ones: pfd_gym.policies.checkpoints.ensemble_members "
+            "and load_reference_policy(ensemble_member_dir(name)))"
+        )
     monitor = MONITORS[name](policy, **params)
     if baseline is not None:
         from ..baseline import parse_baseline

@@ -50,13 +50,5 @@ def test_members_that_cannot_be_compared_are_refused(smolvla, members):
         Ensemble(policy, [policy])
     with pytest.raises(ValueError, match="is a ACTPolicy"):
         Ensemble(policy, [make_policy_from_config(tiny_act_config())])
-
-
-@pytest.mark.parametrize("prog", ["lerobot-eval", "lerobot-rollout"])
-def test_the_lerobot_commands_refuse_it_and_say_where_it_works(prog, capsys):
-    from lerobot_env_pfd_gym.options import parse_monitor_args, split_monitor_args
-
-    with pytest.raises(SystemExit) as err:
-        parse_monitor_args(split_monitor_args(["--monitor", "ensemble"])[0], prog=prog)
-    message = capsys.readouterr().err
-    assert err.value.code == 2 and "needs its members" in message and "Ensemble(policy, members)" in message
+    with pytest.raises(ValueError, match=r"needs its members.*members=\[\.\.\.\]"):
+        make_monitor("ensemble", policy)  # by name alone, as the Gymnasium wrapper's monitor="ensemble"

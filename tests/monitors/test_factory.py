@@ -4,7 +4,7 @@ options, and a threshold or fitted state belongs to the weights it was made with
 import pytest
 import torch
 from conftest import _observation
-from lerobot_env_pfd_gym.options import NOT_FROM_THE_COMMAND_LINE, MonitorConfig
+from lerobot_env_pfd_gym.options import MonitorConfig
 from lerobot_env_pfd_gym.session import MonitorSession
 
 from pfd_gym import CalibrationRecord
@@ -13,10 +13,13 @@ from pfd_gym.calibration import settings_for
 from pfd_gym.envs import METAWORLD_ACTION_SCALE
 from pfd_gym.monitors import MONITORS, ReferenceSet, make_monitor, score_rollouts
 from pfd_gym.monitors import InputRecorder as Recorder
+from pfd_gym.policies.checkpoints import ensemble_members
 from pfd_gym.policies.loading import load_policy
 from pfd_gym.wrapper.tap import build_monitor as wrapper_monitor
 
 K, SIGMA, RND_EPOCHS = 3, 0.1, 20
+#: two of the shipped members keep the test short
+MEMBERS = ensemble_members("smolvla_mw4")[:2]
 
 
 @pytest.fixture(scope="module")
@@ -50,13 +53,17 @@ def _bench_spec(name: str) -> dict:
         return {"method": name, "num_variants": K, "seed": 0}
     if name == "rnd":
         return {"method": name, "seed": 0, "epochs": RND_EPOCHS}
+    if name == "ensemble":
+        return {"method": name, "members": MEMBERS}
     return {"method": name, "seed": 0, "n_components": 2, "n_clusters": 2}
 
 
-@pytest.mark.parametrize("name", [n for n in MONITORS if n not in NOT_FROM_THE_COMMAND_LINE])
+@pytest.mark.parametrize("name", [n for n in MONITORS if n != "learned"])
 def test_plugin_bench_and_factory_build_the_same_monitor(shipped, name):
-    """Every monitor the plugin and the bench take by name (not the learned detector and the ensemble)."""
-    cfg = MonitorConfig(type=name, sigma=SIGMA, num_variants=K, rnd_epochs=RND_EPOCHS, n_components=2, n_clusters=2)
+    """Every monitor the plugin and the bench take by name (the learned detector, which trains on labelled
+    episodes of other tasks: tests/plugin/test_plugin_peers.py)."""
+    cfg = MonitorConfig(type=name, sigma=SIGMA, num_variants=K, rnd_epochs=RND_EPOCHS, n_components=2, n_clusters=2,
+                        members=",".join(MEMBERS) if name == "ensemble" else None)
     assert cfg.ace_scale == METAWORLD_ACTION_SCALE
     plugin = MonitorSession(cfg).build(name, shipped.policy, shipped.preprocessor, shipped.postprocessor)
     bench = bench_monitor(shipped, _bench_spec(name))

@@ -102,15 +102,3 @@ def test_fit_embedded_is_fit_after_embedding_and_refuses_held_out_rollouts(recor
     extra.reset(seed=0, num_entries=1)
     with pytest.raises(ValueError, match="1 extra inputs"):
         extra.predict_prepared(*next(train[0].batches()))
-
-
-@pytest.mark.parametrize("prog", ["lerobot-eval", "lerobot-rollout"])
-def test_the_lerobot_commands_refuse_it_and_say_where_it_works(prog, capsys):
-    from lerobot_env_pfd_gym.options import parse_monitor_args, split_monitor_args
-
-    mine, _ = split_monitor_args(["--monitor", "learned"])
-    with pytest.raises(SystemExit) as err:
-        parse_monitor_args(mine, prog=prog)
-    message = capsys.readouterr().err
-    assert err.value.code == 2 and "failed and successful rollouts" in message and "LearnedDetector" in message
-    assert parse_monitor_args(split_monitor_args(["--monitor", "stac"])[0], prog=prog).names == ["stac"]
