@@ -335,6 +335,20 @@ def paper_table(results: dict, methods: list[str]) -> str:
     return _table(header, rows, [None] * len(header))
 
 
+def plain_heading(cfg: dict) -> list[str]:
+    """The heading of the paper's metrics: whole episodes are length-free only when every one runs to the limit."""
+    what = ("AUROC of U_max, balanced accuracy at the conformal threshold, detection time (% of the episode's "
+            "inferences at the first alarm) over whole episodes")
+    if cfg.get("fixed_length"):
+        return ["### The paper's metrics as they are (every episode runs to the time limit)", "",
+                f"{what}: with `--fixed-length` every rollout has the same number of inferences, so these are "
+                "free of the length confound; they differ from the matched metrics in pairing failures with the "
+                "successes of every task, not of the same task only.", ""]
+    return ["### The paper's metrics as they are (confounded by episode length)", "",
+            f"{what}: a failure runs to the time limit and so has more inferences to peak on than a success; "
+            "compare with the control rows.", ""]
+
+
 def markdown(results: dict, command: str | None = None) -> str:
     """Every table of a run as one Markdown document."""
     cfg = results["config"]
@@ -374,11 +388,7 @@ def markdown(results: dict, command: str | None = None) -> str:
                 f"({', '.join(run['tasks'])}); PFD sigma = {run['sigma']:g} ({sel['rule']}).", ""]
         out += ["### Failure detection under shift (length-controlled)", "", main_table(run, methods), "",
                 null_ranges(run), ""]
-        out += ["### The paper's metrics as they are (confounded by episode length)", "",
-                "AUROC of U_max, balanced accuracy at the conformal threshold, detection time (% of the episode's "
-                "inferences at the first alarm) over whole episodes: a failure runs to the time limit and so has "
-                "more inferences to peak on than a success; compare with the control rows.", "",
-                plain_table(run, methods), ""]
+        out += plain_heading(cfg) + [plain_table(run, methods), ""]
         out += ["### 95% bootstrap intervals, and paired p-values of PFD's matched AUROC above each method's", "",
                 f"Rollouts resampled with replacement within class (and within task for the matched AUROC), "
                 f"{cfg.get('n_boot', 1000)} resamples; the threshold stays fixed. p(PFD > it): one-sided paired "

@@ -18,7 +18,7 @@ from pfd_gym.bench import QUICK, BenchConfig, run_benchmark
 from pfd_gym.bench.config import METHODS, STRENGTHS, eval_seed, id_seed
 from pfd_gym.bench.jobs import load_shard
 from pfd_gym.bench.protocol import Bench
-from pfd_gym.bench.report import PAPER, main_table, plain_table
+from pfd_gym.bench.report import PAPER, main_table, markdown, plain_table
 from pfd_gym.monitors import score_rollouts
 from pfd_gym.seeds import BENCH_EVAL_SEED_BASE, BENCH_ID_SEED_BASE, SEEDS_PER_TASK
 
@@ -539,6 +539,8 @@ def test_fixed_length_runs_every_episode_to_the_limit_and_reports_what_follows_s
     after = results["policies"][KEY]["after_success"]
     assert set(after) == {"none", "pos"} and all(a["successes"] == 0 for a in after.values())
     assert all(a["u_failures"] > 0 for a in after.values())  # every rollout's U_t counted with the failures
+    text = markdown(results)  # whole episodes of one length carry no length confound, and the report says so
+    assert "(every episode runs to the time limit)" in text and "confounded by episode length" not in text
 
 
 def _pool_parent(tmp_path, then: list[str]):
@@ -704,7 +706,6 @@ def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_
             assert all(np.isfinite(u).all() for u in bench.raw_scores(member_run, entry["pfd"]["spec"], "pos"))
 
     # results.md: one section per ablation; every other section exactly that of the run without them
-    from pfd_gym.bench.report import markdown
 
     text = (copy / "results.md").read_text()
     for title in ABLATION_TITLES[:3]:
@@ -756,7 +757,6 @@ def test_the_default_configuration_keeps_its_results_keys_and_methods(mini):
 
 def test_activation_noise_is_scored_beside_pfd_on_the_same_recordings_reproducibly(mini, tmp_path):
     """The second perturbation family in pfd-bench: --methods ...,activation_noise, with its sigma and the target ablation."""
-    from pfd_gym.bench.report import markdown
 
     config, root, results = mini
     shifted = ["pos", "env", "obj"]
