@@ -161,7 +161,8 @@ def main_table(run: dict, methods: list[str]) -> str:
 
 
 def plain_table(run: dict, methods: list[str]) -> str:
-    """The paper's metrics as they are (AUROC, balanced accuracy, detection time): confounded by episode length."""
+    """The paper's metrics as they are (AUROC, balanced accuracy, detection time): confounded by episode length
+    unless every episode runs to the limit (``plain_heading``)."""
     shifts = run["shifts"]
     header = ["method"]
     for s in shifts:

@@ -706,7 +706,6 @@ def test_aggregate_and_reduce_ablations_reuse_the_recordings_and_leave_the_main_
             assert all(np.isfinite(u).all() for u in bench.raw_scores(member_run, entry["pfd"]["spec"], "pos"))
 
     # results.md: one section per ablation; every other section exactly that of the run without them
-
     text = (copy / "results.md").read_text()
     for title in ABLATION_TITLES[:3]:
         assert text.count(title) == 1, title
@@ -757,7 +756,6 @@ def test_the_default_configuration_keeps_its_results_keys_and_methods(mini):
 
 def test_activation_noise_is_scored_beside_pfd_on_the_same_recordings_reproducibly(mini, tmp_path):
     """The second perturbation family in pfd-bench: --methods ...,activation_noise, with its sigma and the target ablation."""
-
     config, root, results = mini
     shifted = ["pos", "env", "obj"]
     noisy = config.replace(methods=[*METHODS, "activation_noise"], noise_sigma=0.2,
