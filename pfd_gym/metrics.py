@@ -71,19 +71,24 @@ def detection_time(score_traces, failed, threshold: float) -> float:
     return float(np.mean(times)) if times else float("nan")
 
 
-def detection_time_is_reportable(tpr: float, tnr: float) -> bool:
-    """Whether a detection time enters averages (TPR and TNR both at least 0.4)."""
+def _missing(value: float | None) -> bool:
+    # None is how a results.json read back from disk spells NaN (strict JSON has no NaN).
+    return value is None or math.isnan(value)
+
+
+def detection_time_is_reportable(tpr: float | None, tnr: float | None) -> bool:
+    """Whether a detection time enters averages (TPR and TNR both at least 0.4; None counts as NaN)."""
     return (
-        not math.isnan(tpr)
-        and not math.isnan(tnr)
+        not _missing(tpr)
+        and not _missing(tnr)
         and tpr >= MIN_RATE_FOR_DETECTION_TIME
         and tnr >= MIN_RATE_FOR_DETECTION_TIME
     )
 
 
-def format_detection_time(value: float, tpr: float, tnr: float, digits: int = 2) -> str:
-    """A detection time as the tables show it: in parentheses when not reportable."""
-    if math.isnan(value):
+def format_detection_time(value: float | None, tpr: float | None, tnr: float | None, digits: int = 2) -> str:
+    """A detection time as the tables show it: in parentheses when not reportable, ``-`` when missing."""
+    if _missing(value):
         return "-"
     text = f"{value:.{digits}f}"
     return text if detection_time_is_reportable(tpr, tnr) else f"({text})"

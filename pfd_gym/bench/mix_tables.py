@@ -4,9 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import METHOD_LABELS
+from .config import METHOD_LABELS, SHIFTED
 from .relative import ORACLE
 from .tables import false_alarm_table, fmt, with_ci
+
+
+def ordered(names) -> list[str]:
+    """Set names in the tables' order: none, the shifts, each shift's mix, then none+all.
+
+    A results.json read back from disk has its keys sorted, so the order cannot come from the dict.
+    """
+    canon = ["none", *SHIFTED, *(f"none+{s}" for s in SHIFTED), "none+all"]
+    return sorted(names, key=lambda n: (canon.index(n) if n in canon else len(canon), n))
 
 
 def _ci(row: dict) -> str:
@@ -37,7 +46,7 @@ def mix_table(run: dict, methods: list[str]) -> str | None:
     mix = run.get("deployment_mix")
     if not mix:
         return None
-    names = list(mix["sets"])
+    names = ordered(mix["sets"])
     lines = _lines(["method"] + [f"{h} matched AUROC [95%] / Bal.Acc." for h in _header(names, mix["sets"])])
     for m in [m for m in methods if m in mix["methods"]]:
         rows = mix["methods"][m]["metrics"]
@@ -61,7 +70,7 @@ def mix_pvalues(run: dict, methods: list[str]) -> str | None:
     mix = run.get("deployment_mix")
     if not mix or not any("pfd_beats" in mix["methods"].get(m, {}) for m in methods):
         return None
-    names = list(mix["sets"])
+    names = ordered(mix["sets"])
     lines = _lines(["method", *[f"p(PFD > it), {n}" for n in names]])
     for m in [m for m in methods if "pfd_beats" in mix["methods"].get(m, {})]:
         beats = mix["methods"][m]["pfd_beats"]
@@ -75,7 +84,7 @@ def leaders_table(run: dict) -> str | None:
     if not rows:
         return None
     lines = _lines(["set", "best (matched AUROC)", "runner-up (matched AUROC)", "p(best > runner-up)"])
-    for n, r in rows.items():
+    for n, r in ((n, rows[n]) for n in ordered(rows)):
         a, b = r["matched_auroc"]
         first, second = METHOD_LABELS.get(r["first"], r["first"]), METHOD_LABELS.get(r["second"], r["second"])
         lines.append(f"| {n} | {first} ({fmt(a)}) | {second} ({fmt(b)}) | {fmt(r['p'])} |")
@@ -88,7 +97,7 @@ def relative_table(run: dict, methods: list[str]) -> str | None:
     if not rel:
         return None
     main = rel["main"]
-    names = list(rel["sets"])
+    names = ordered(rel["sets"])
     mix = run.get("deployment_mix") or {"methods": {}}
     lines = _lines(["method", "score"] + _header(names, rel["sets"]))
     for m in [m for m in methods if m in rel["variants"][main]]:
@@ -108,7 +117,7 @@ def relative_pvalues(run: dict) -> str | None:
     pv = rel.get("pvalues")
     if not pv:
         return None
-    names = list(pv)
+    names = ordered(pv)
     keys = [("vs_paper_pfd", "> PFD, the paper's U_t"), ("vs_paper_rnd", "> RND, the paper's U_t"),
             ("vs_relative_rnd", f"> RND, `{rel['main']}`")]
     lines = _lines(["PFD `" + rel["main"] + "`"] + names)
@@ -123,18 +132,23 @@ def relative_false_alarms(run: dict, methods: list[str]) -> str | None:
     return false_alarm_table(rel.get("variants", {}).get(rel.get("main"), {}), methods)
 
 
-def variant_table(run: dict, methods: list[str]) -> str | None:
-    """Every variant: per method the matched AUROC averaged over the shifted sets, and on ``none+all``."""
+def variant_table(run: dict, methods: list[str], order: list[str] | None = None) -> str | None:
+    """Every variant: per method the matched AUROC averaged over the shifted sets, and on ``none+all``.
+
+    ``order``: the variants in the run's order (its config's ``baseline_variants``; the main one first).
+    """
     rel = run.get("baseline_relative")
     if not rel:
         return None
-    shifted = [n for n in rel["sets"] if n != "none" and "+" not in n]
-    mix = "none+all" if "none+all" in rel["sets"] else next((n for n in rel["sets"] if "+" in n), None)
+    shifted = [n for n in ordered(rel["sets"]) if n != "none" and "+" not in n]
+    mix = "none+all" if "none+all" in rel["sets"] else next((n for n in ordered(rel["sets"]) if "+" in n), None)
     present = [m for m in methods if m in rel["variants"][rel["main"]]]
     header = ["variant"] + [f"{METHOD_LABELS.get(m, m)} {k}" for m in present
                             for k in ("within shift (avg)", mix or "mix")]
     lines = _lines(header)
-    for variant, per_method in rel["variants"].items():
+    names = [rel["main"], *(v for v in order or [] if v != rel["main"])]
+    names = [v for v in names if v in rel["variants"]] + sorted(set(rel["variants"]) - set(names))
+    for variant, per_method in ((v, rel["variants"][v]) for v in names):
         cells = []
         for m in present:
             rows = per_method[m]["metrics"]
@@ -151,7 +165,7 @@ def over_time_table(run: dict) -> str | None:
             if not any("skipped" in v for v in e.values())}
     if not over:
         return None
-    names = list(rel["sets"])
+    names = ordered(rel["sets"])
     main = rel["main"]
     mix = run.get("deployment_mix") or {"methods": {}}
     lines = _lines(["method", "score", "threshold"] + names + ["held-out false alarms"])
@@ -179,8 +193,11 @@ def _fa(fa: dict | None) -> str:
     return f"{fa['flagged']} / {fa['num_rollouts']} ({fa['low']:.3f}-{fa['high']:.3f})"
 
 
-def sections(run: dict, methods: list[str]) -> list[str]:
-    """The Markdown sections of one policy run (empty when the run has neither part)."""
+def sections(run: dict, methods: list[str], variants: list[str] | None = None) -> list[str]:
+    """The Markdown sections of one policy run (empty when the run has neither part).
+
+    ``variants``: the baseline variants in the order the tables list them (the config's).
+    """
     out: list[str] = []
     t = mix_table(run, methods)
     if t:
@@ -210,7 +227,7 @@ def sections(run: dict, methods: list[str]) -> list[str]:
                               relative_false_alarms(run, methods)),
                              ("Thresholds over time: matched Bal.Acc. at a constant threshold and at a functional "
                               "conformal band (SAFE's; the calibration set split in two halves)", over_time_table(run)),
-                             ("Every variant (point estimates of the matched AUROC)", variant_table(run, methods))):
+                             ("Every variant (point estimates of the matched AUROC)", variant_table(run, methods, variants))):
             if table:
                 out += [f"#### {title}", "", table, ""]
     return out

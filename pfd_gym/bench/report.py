@@ -263,7 +263,7 @@ def after_success_table(run: dict) -> str | None:
         return None
     lines = ["| shift | successes | steps after the first success still successful | successful at the end "
              "| PFD mean U_t up to the first success | after it | in failures |", "|---|---|---|---|---|---|---|"]
-    for shift, r in rows.items():
+    for shift, r in ((s, rows[s]) for s in SHIFTED if s in rows):
         lines.append(f"| {shift} | {r['successes']} | {fmt(r['success_kept'], 2)} | {fmt(r['final_success'], 2)} "
                      f"| {fmt(r['u_before'], 4)} | {fmt(r['u_after'], 4)} | {fmt(r['u_failures'], 4)} |")
     return "\n".join(lines)
@@ -411,7 +411,7 @@ def markdown(results: dict, command: str | None = None) -> str:
                     "interval in brackets; in parentheses the 2.5-97.5% range of an i.i.d. score through the "
                     "same path. A method can see a shift (first column) without telling which shifted rollouts "
                     "will fail (second).", "", t, ""]
-        out += mix_sections(run, methods)
+        out += mix_sections(run, methods, cfg.get("baseline_variants"))
         t = after_success_table(run)
         if t:
             out += ["### After success (fixed-length episodes run on to the time limit)", "", t, ""]

@@ -35,12 +35,32 @@ def run_benchmark(config: BenchConfig, out: str | Path, workers: int = 1, progre
     results["figures"] = figures
     results = to_jsonable(results)
     write_json(out / "results.json", to_jsonable(results, nan_to_none=True))
-    (out / "results.md").write_text(markdown(results, command) + "".join(
-        f"\n![{name}]({name})\n" for name in figures))
+    (out / "results.md").write_text(render(results))
     results["_computed"] = {k: list(v) for k, v in bench.executor.computed.items()}
     return results
+
+
+def render(results: dict) -> str:
+    """results.md of a run: the tables and its figures, from the results in memory or read back from disk."""
+    return markdown(results, results.get("command")) + "".join(
+        f"\n![{name}]({name})\n" for name in results.get("figures", []))
 
 
 def load_results(out: str | Path) -> dict:
     """results.json of a finished run (missing numbers, NaN in memory, are null there)."""
     return json.loads((Path(out) / "results.json").read_text())
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Write results.md again from results.json, e.g. after the report's tables changed."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="python -m pfd_gym.bench.run", description=main.__doc__)
+    p.add_argument("out", type=Path, help="a pfd-bench output directory (holding results.json)")
+    args = p.parse_args(argv)
+    (args.out / "results.md").write_text(render(load_results(args.out)))
+    print(f"wrote {args.out / 'results.md'}")
+
+
+if __name__ == "__main__":
+    main()

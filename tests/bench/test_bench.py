@@ -188,6 +188,21 @@ def test_outputs_json_markdown_and_figures(mini):
     assert len(results["policies"][KEY]["curves"]) == 3  # one failure per shift
 
 
+def test_results_json_read_back_renders_the_same_tables(mini, tmp_path):
+    # strict JSON has null for NaN and sorted keys: neither may change a table
+    from pfd_gym.bench.run import load_results, main, render
+
+    _, root, results = mini
+    data = load_results(root)
+    assert list(data["policies"][KEY]["deployment_mix"]["sets"]) != list(results["policies"][KEY]["deployment_mix"]["sets"])
+    assert render(data) == (root / "results.md").read_text() == render(results)
+    copy = tmp_path / "copy"
+    copy.mkdir()
+    shutil.copy(root / "results.json", copy / "results.json")
+    main([str(copy)])
+    assert (copy / "results.md").read_text() == (root / "results.md").read_text()
+
+
 def test_resume_recomputes_only_what_is_missing_and_gives_the_same_numbers(mini, tmp_path):
     config, root, results = mini
     copy = tmp_path / "copy"
