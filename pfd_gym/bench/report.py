@@ -18,6 +18,7 @@ from ..metrics import detection_time_is_reportable, format_detection_time
 from . import tables
 from .ablation_tables import ablation_sections
 from .config import METHOD_LABELS, SHIFTED
+from .mix_tables import ordered
 from .mix_tables import sections as mix_sections
 from .tables import CONTROL_LABELS, fmt, with_ci
 
@@ -263,7 +264,7 @@ def after_success_table(run: dict) -> str | None:
         return None
     lines = ["| shift | successes | steps after the first success still successful | successful at the end "
              "| PFD mean U_t up to the first success | after it | in failures |", "|---|---|---|---|---|---|---|"]
-    for shift, r in ((s, rows[s]) for s in SHIFTED if s in rows):
+    for shift, r in ((s, rows[s]) for s in ordered(rows)):
         lines.append(f"| {shift} | {r['successes']} | {fmt(r['success_kept'], 2)} | {fmt(r['final_success'], 2)} "
                      f"| {fmt(r['u_before'], 4)} | {fmt(r['u_after'], 4)} | {fmt(r['u_failures'], 4)} |")
     return "\n".join(lines)

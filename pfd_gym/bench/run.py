@@ -50,17 +50,3 @@ def load_results(out: str | Path) -> dict:
     """results.json of a finished run (missing numbers, NaN in memory, are null there)."""
     return json.loads((Path(out) / "results.json").read_text())
 
-
-def main(argv: list[str] | None = None) -> None:
-    """Write results.md again from results.json, e.g. after the report's tables changed."""
-    import argparse
-
-    p = argparse.ArgumentParser(prog="python -m pfd_gym.bench.run", description=main.__doc__)
-    p.add_argument("out", type=Path, help="a pfd-bench output directory (holding results.json)")
-    args = p.parse_args(argv)
-    (args.out / "results.md").write_text(render(load_results(args.out)))
-    print(f"wrote {args.out / 'results.md'}")
-
-
-if __name__ == "__main__":
-    main()

@@ -190,7 +190,8 @@ def test_outputs_json_markdown_and_figures(mini):
 
 def test_results_json_read_back_renders_the_same_tables(mini, tmp_path):
     # strict JSON has null for NaN and sorted keys: neither may change a table
-    from pfd_gym.bench.run import load_results, main, render
+    from pfd_gym.bench.rerender import main
+    from pfd_gym.bench.run import load_results, render
 
     _, root, results = mini
     data = load_results(root)
@@ -556,6 +557,8 @@ def test_fixed_length_runs_every_episode_to_the_limit_and_reports_what_follows_s
     assert all(a["u_failures"] > 0 for a in after.values())  # every rollout's U_t counted with the failures
     text = markdown(results)  # whole episodes of one length carry no length confound, and the report says so
     assert "(every episode runs to the time limit)" in text and "confounded by episode length" not in text
+    after_table = text.split("### After success")[1]
+    assert after_table.index("| none | 0 |") < after_table.index("| pos | 0 |")  # every set, in the tables' order
 
 
 def _pool_parent(tmp_path, then: list[str]):
