@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from .config import METHOD_LABELS, SHIFTED
-from .relative import ORACLE
+from .relative import ORACLE, mix_names
 from .tables import false_alarm_table, fmt, with_ci
 
 
@@ -14,7 +14,7 @@ def ordered(names) -> list[str]:
 
     A results.json read back from disk has its keys sorted, so the order cannot come from the dict.
     """
-    canon = ["none", *SHIFTED, *(f"none+{s}" for s in SHIFTED), "none+all"]
+    canon = ["none", *SHIFTED, *mix_names(["none", *SHIFTED])]
     return sorted(names, key=lambda n: (canon.index(n) if n in canon else len(canon), n))
 
 

@@ -49,4 +49,3 @@ def render(results: dict) -> str:
 def load_results(out: str | Path) -> dict:
     """results.json of a finished run (missing numbers, NaN in memory, are null there)."""
     return json.loads((Path(out) / "results.json").read_text())
-
