@@ -60,7 +60,7 @@ class MonitorConfig:
     terminate_on_alarm: bool = False
     # Score off the critical path (--monitor.async=true): the executed chunk comes back at the unmonitored
     # latency and the other variants run in a worker thread; same actions, same scores (pfd, sampling, ace,
-    # activation_noise, stac).
+    # activation_noise, stac, ensemble).
     # `async` is a Python keyword, so the field is `asynchronous` and --monitor.async is mapped onto it.
     asynchronous: bool = False
     # ACE: the env's action scale for delta actions (Meta-World: 0.01, pfd_gym.envs.METAWORLD_ACTION_SCALE);
@@ -170,9 +170,10 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
             "episodes anyway\n"
         )
         sys.exit(2)
-    if cfg.asynchronous and cfg.names[0] not in ("pfd", "sampling", "ace", "activation_noise", "stac"):
+    if cfg.asynchronous and cfg.names[0] not in ("pfd", "sampling", "ace", "activation_noise", "stac", "ensemble"):
         sys.stderr.write(
-            f"{prog}: error: --monitor.async needs pfd, sampling, ace, activation_noise or stac, got {cfg.type}\n"
+            f"{prog}: error: --monitor.async needs pfd, sampling, ace, activation_noise, stac or ensemble, "
+            f"got {cfg.type}\n"
         )
         sys.exit(2)
     from pfd_gym.baseline import parse_baseline

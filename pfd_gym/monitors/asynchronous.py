@@ -37,9 +37,9 @@ from ..perturb.threads import in_thread
 from .base import Monitor
 
 
-def layer_modules(policy: torch.nn.Module) -> list[torch.nn.Module]:
-    """Every entry of every ``nn.ModuleList`` of the policy: the layers, where the worker may pause."""
-    return [m for ml in policy.modules() if isinstance(ml, torch.nn.ModuleList) for m in ml]
+def layer_modules(*models: torch.nn.Module) -> list[torch.nn.Module]:
+    """Every entry of every ``nn.ModuleList`` of the models: the layers, where the worker may pause."""
+    return [m for model in models for ml in model.modules() if isinstance(ml, torch.nn.ModuleList) for m in ml]
 
 
 class _YieldPoints:
@@ -119,21 +119,27 @@ def _worker(jobs: queue.Queue, niceness: int | None, stream, yield_points: "_Yie
         pending, score, event = job
         pending.started = time.perf_counter()
         try:
-            if stream is None:
-                if yield_points is None:
-                    value = score()
-                else:
-                    with yield_points:
-                        value = score()
-            else:
-                stream.wait_event(event)  # the chunk's pass (and the prefix it cached) is done on the caller's stream
-                with torch.cuda.stream(stream):
-                    value = score()
-                    stream.synchronize()  # before the inputs' memory can be reused on another stream
+            # grad mode is per thread: a score never needs one, and the caller's inputs may be inference tensors
+            # (lerobot-eval runs in torch.inference_mode), which a pass that records a graph refuses
+            with torch.no_grad():
+                value = _run(score, stream, event, yield_points)
             pending._set(value=value.detach())
         except BaseException as err:  # noqa: BLE001 -- handed to the caller
             pending._set(error=err)
         del job, score, event
+
+
+def _run(score, stream, event, yield_points: "_YieldPoints | None") -> torch.Tensor:
+    if stream is None:
+        if yield_points is None:
+            return score()
+        with yield_points:
+            return score()
+    stream.wait_event(event)  # the chunk's pass (and the prefix it cached) is done on the caller's stream
+    with torch.cuda.stream(stream):
+        value = score()
+        stream.synchronize()  # before the inputs' memory can be reused on another stream
+    return value
 
 
 class AsyncMonitor:
@@ -148,14 +154,16 @@ class AsyncMonitor:
 
     Args:
         monitor: a monitor that can act before it scores (``defers_score``):
-            `PFD` (``exact_base=True`` or ``mode="sequential"``), `Sampling`, `ACE`.
+            `PFD` (``exact_base=True`` or ``mode="sequential"``), `Sampling`, `ACE`,
+            `Ensemble` (whose worker runs the members' passes).
         max_pending: how many earlier inferences may still be scoring while a
             new chunk is computed; beyond that ``predict`` waits for the oldest
             first.  1 (default) lets the worker finish inference t while the
             caller computes chunk t+1 (both run; the worker at low priority);
             0 waits for every score before the next chunk (the worker never
             competes with the caller, but an unfinished score delays the chunk).
-        yield_to_caller: on the CPU, the worker pauses at the next layer
+        yield_to_caller: on the CPU, the worker pauses at the next layer (of
+            the modules its passes run: ``monitor.scoring_modules()``)
             while the caller computes a chunk, so the two never share the
             cores (on a GPU the side stream overlaps instead).
         niceness: the worker thread's nice value on Linux (``None``: the
@@ -196,7 +204,7 @@ class AsyncMonitor:
             )
             raise ValueError(
                 f"{type(monitor).__name__} cannot return the executed chunk before scoring{hint}; "
-                f"asynchronous monitoring needs PFD, Sampling or ACE"
+                f"asynchronous monitoring needs PFD, Sampling, ACE or Ensemble"
             )
         if max_pending < 0:
             raise ValueError(f"max_pending must be >= 0, got {max_pending}")
@@ -307,7 +315,7 @@ class AsyncMonitor:
         if device.type == "cuda":
             self._stream = torch.cuda.Stream(device)
         elif self.yield_to_caller:
-            yield_points = _YieldPoints(layer_modules(self.monitor.policy), self._caller_idle)
+            yield_points = _YieldPoints(layer_modules(*self.monitor.scoring_modules()), self._caller_idle)
         self._thread = threading.Thread(
             target=_worker, args=(self._jobs, self.niceness, self._stream, yield_points), name="pfd-gym-monitor",
             daemon=True,

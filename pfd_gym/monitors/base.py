@@ -208,6 +208,10 @@ class Monitor(BaseEstimator, ABC):
         chunk, u = self.predict_prepared(batch, noise)
         return chunk, lambda: u
 
+    def scoring_modules(self) -> list[nn.Module]:
+        """The modules whose passes compute the score: where `AsyncMonitor`'s worker pauses for the caller."""
+        return [self.policy]
+
     def fit(self, reference) -> "Monitor":
         return self
 

@@ -87,3 +87,7 @@ class Ensemble(VarianceMonitor):
 
     #: chunk 0 (the executed one) is computed before the members'
     defers_score = True
+
+    def scoring_modules(self) -> list[nn.Module]:
+        return [self.policy, *self.members]  # the worker's passes are the members'
+

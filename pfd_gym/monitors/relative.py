@@ -175,6 +175,9 @@ class BaselineRelative(Monitor):
 
         return chunk, relative
 
+    def scoring_modules(self) -> list:
+        return self.monitor.scoring_modules()
+
     def fitted_state(self) -> dict[str, Any]:
         """The baseline, and the wrapped monitor's own fitted state where it has one."""
         state = super().fitted_state()

@@ -9,8 +9,9 @@ from conftest import _observation, _policy_batch, assert_same_weights, hook_coun
 from test_wrapper import BlinkEnv, run_episode
 
 from pfd_gym import PFD, PFDMonitorVectorWrapper, PFDMonitorWrapper
-from pfd_gym.monitors import ACE, AsyncMonitor, Sampling, WorkerError, weights_fingerprint
-from pfd_gym.policies import make_processors, to_policy_batch
+from pfd_gym.monitors import ACE, AsyncMonitor, Ensemble, Sampling, WorkerError, weights_fingerprint
+from pfd_gym.monitors.asynchronous import layer_modules
+from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config, to_policy_batch
 
 
 def _noise(policy, batch_size=2, seed=0):
@@ -130,6 +131,39 @@ def test_reset_waits_for_outstanding_scores_and_close_stops_the_worker(smolvla):
     assert not thread.is_alive() and not monitor.running
     with pytest.raises(RuntimeError, match="closed"):
         monitor.predict_prepared(dict(b0), z0)
+
+
+def test_an_ensembles_worker_scores_as_the_sync_ensemble_and_pauses_in_the_members_layers(smolvla):
+    """The worker's passes are the members': it must pause at their layers, not only the policy's, while the caller
+    computes a chunk. Simulated: on the worker's first member layer the caller turns busy for 0.3 s."""
+    policy, _ = smolvla
+    torch.manual_seed(1)
+    members = [make_policy_from_config(tiny_smolvla_config()) for _ in range(2)]
+    with torch.inference_mode():  # as lerobot-eval makes its batches: the worker must not record a graph on them
+        inputs = _inputs(policy, 2)
+    expected = [Ensemble(policy, members).predict_prepared(dict(b), z) for b, z in inputs]
+    first = layer_modules(members[0])[0]
+    seen, released = [], threading.Event()
+    with AsyncMonitor(Ensemble(policy, members)) as monitor:
+        def busy_caller(module, args):
+            if threading.current_thread() is not threading.main_thread() and not seen:
+                monitor._caller_idle.clear()
+                threading.Timer(0.3, lambda: (released.set(), monitor._caller_idle.set())).start()
+
+        def after(module, args, output):
+            if threading.current_thread() is not threading.main_thread():
+                seen.append(released.is_set())
+
+        handles = [first.register_forward_pre_hook(busy_caller), first.register_forward_hook(after)]
+        try:
+            for (b, z), (sync_chunk, u) in zip(inputs, expected):  # one at a time: only the timer ends the pause
+                chunk, pending = monitor.predict_prepared(dict(b), z)
+                assert torch.equal(chunk, sync_chunk) and torch.equal(pending.result(), u)
+        finally:
+            for h in handles:
+                h.remove()
+    assert seen and all(seen)  # every member layer ran after the caller was done
+    assert all(hook_count(m) == 0 for m in members)
 
 
 def test_monitors_that_cannot_act_before_scoring_are_refused(smolvla):

@@ -15,6 +15,11 @@ def test_async_is_the_asynchronous_field(args):
     assert parse_monitor_args(split_monitor_args(["--monitor", "pfd"])[0]).asynchronous is False
 
 
+@pytest.mark.parametrize("monitor", ["pfd", "sampling", "ace", "activation_noise", "stac", "ensemble"])
+def test_async_is_accepted_for_every_monitor_that_acts_before_it_scores(monitor):
+    assert parse_monitor_args(split_monitor_args(["--monitor", monitor, "--monitor.async=true"])[0]).asynchronous
+
+
 @pytest.mark.parametrize("monitors", ["pca_kmeans", "pfd,sampling"])
 def test_async_is_refused_where_nothing_scores_while_the_episodes_run(monitors, capsys):
     mine, _ = split_monitor_args(["--monitor", monitors, "--monitor.async=true"])

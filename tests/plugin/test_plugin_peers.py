@@ -212,7 +212,7 @@ def test_lerobot_rollout_learned_holds_out_the_robots_task_and_writes_its_scores
 
 
 @pytest.mark.slow
-def test_lerobot_eval_ensemble_runs_the_shipped_members_by_default(plain, tmp_path):
+def test_lerobot_eval_ensemble_runs_the_shipped_members_by_default_also_asynchronously(plain, tmp_path):
     info, out = lerobot_eval(tmp_path / "ensemble", "--monitor", "ensemble")
     settings = info["monitor"]["overall"]["ensemble"]["settings"]
     expected = [weights_fingerprint(load_reference_policy(ensemble_member_dir(n))[0])
@@ -220,4 +220,8 @@ def test_lerobot_eval_ensemble_runs_the_shipped_members_by_default(plain, tmp_pa
     assert settings["members"] == expected and len(expected) >= 4
     raw = [np.asarray(e["monitors"]["ensemble"]["raw"]) for e in _episodes(out)]
     assert all(len(u) == 6 and (u > 0).all() for u in raw)
+    _same_episodes(info, plain)
+    # off the critical path (the worker runs the members' passes): the same episodes and the same scores
+    info, out = lerobot_eval(tmp_path / "async", "--monitor", "ensemble", "--monitor.async=true")
+    assert [e["monitors"]["ensemble"]["raw"] for e in _episodes(out)] == [u.tolist() for u in raw]
     _same_episodes(info, plain)
