@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import inspect
 import threading
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
 
 import torch
 
@@ -77,11 +77,19 @@ def for_rows(value, rows: int | None):
 
 
 @contextmanager
-def guided(policy, guidance: dict):
-    """While the block runs, in this thread, ``policy.model.sample_actions`` gets the RTC guidance."""
+def guided(policies, guidance: dict):
+    """While the block runs, in this thread, ``model.sample_actions`` of the policy (or of each policy of a
+    list: an ensemble's members too) gets the RTC guidance."""
     if not guidance:
         yield
         return
+    if isinstance(policies, list | tuple):
+        with ExitStack() as stack:
+            for policy in policies:
+                stack.enter_context(guided(policy, guidance))
+            yield
+        return
+    policy = policies
 
     def make(original):
         def sample_actions(*args, **kwargs):
@@ -105,6 +113,10 @@ class RTCTap(PolicyTap):
       reaches the tap's chunk method with those keywords; the monitor runs
       inside `guided` with them (in the asynchronous mode the worker's passes
       too), so every variant is the guided sampling RTC runs.
+    - The other policies the monitor's passes run (an ensemble's members,
+      ``monitor.scoring_modules()``) are guided too: while attached they run
+      RTC with the policy's ``rtc_config`` (each its own processor), so every
+      chunk scored is RTC's guided sampling; detaching puts their own back.
     - ``lock``: one inference, one ``reset_monitor`` or the release at a time
       (a reset redraws the factors the perturbed pass reads).
     - Scores are handed to the control loop through their own list;
@@ -117,6 +129,10 @@ class RTCTap(PolicyTap):
     def __init__(self, policy, monitor, runner=None):
         check_rtc_policy(policy)
         super().__init__(policy, monitor, runner)
+        self.others = [m for m in self.monitor.scoring_modules() if m is not policy]
+        for other in self.others:
+            check_rtc_policy(other)
+        self._others_rtc: list = []
         self.lock = threading.RLock()
         self._handoff = threading.Lock()
         self._ready: list = []
@@ -131,6 +147,11 @@ class RTCTap(PolicyTap):
             return
         super().attach()
         inner = vars(self.policy)[self.method]  # PolicyTap's monitored chunk method
+        self._others_rtc = [(m, m.config.rtc_config, getattr(m, "rtc_processor", None)) for m in self.others]
+        for other in self.others:
+            other.config.rtc_config = self.policy.config.rtc_config
+            other.init_rtc_processor()
+        policies = [self.policy, *self.others]
 
         def rtc_chunk(batch, noise=None, **kwargs):
             guidance = {k: kwargs.pop(k) for k in RTC_KWARGS if k in kwargs}
@@ -138,7 +159,7 @@ class RTCTap(PolicyTap):
                 generation, start = self.generation, len(self.pending)
                 self._guidance = guidance
                 try:
-                    with guided(self.policy, guidance):
+                    with guided(policies, guidance):
                         chunk = inner(batch, noise, **kwargs)
                 finally:
                     self._guidance = {}
@@ -158,13 +179,14 @@ class RTCTap(PolicyTap):
         """The asynchronous mode: the score callable the worker runs enters the same guidance."""
         monitor = self.monitor
         split = monitor.predict_split
+        policies = [self.policy, *self.others]
 
         def predict_split(batch, noise=None):
             chunk, score = split(batch, noise)
             guidance = self._guidance  # this inference's (set under the lock by rtc_chunk)
 
             def guided_score():
-                with guided(self.policy, guidance):
+                with guided(policies, guidance):
                     return score()
 
             return chunk, guided_score
@@ -174,6 +196,10 @@ class RTCTap(PolicyTap):
     def detach(self) -> None:
         with self.lock:
             vars(self.monitor).pop("predict_split", None)
+            for other, config, processor in self._others_rtc:
+                other.config.rtc_config = config
+                other.rtc_processor = other.model.rtc_processor = processor
+            self._others_rtc = []
             super().detach()
             with self._handoff:
                 self._ready.clear()

@@ -113,6 +113,50 @@ def test_the_executed_chunk_is_rtcs_own_bitwise_and_the_variants_run_the_same_gu
     assert "sample_actions" not in vars(policy.model) and "embed_prefix" not in vars(policy.model)
 
 
+def test_an_ensembles_members_run_rtcs_guided_sampling_too_and_get_their_own_config_back(rtc_policy):
+    from lerobot.policies.rtc.configuration_rtc import RTCConfig
+    from lerobot_env_pfd_gym.rtc import RTCTap
+
+    from pfd_gym.monitors import AsyncMonitor, Ensemble
+    from pfd_gym.policies import make_policy_from_config, tiny_smolvla_config
+
+    policy, batch = rtc_policy
+    guidance = guidance_for(policy, delay=1, seed=3)
+    torch.manual_seed(2)
+    members = [make_policy_from_config(tiny_smolvla_config()).eval() for _ in range(2)]
+    before = [snapshot(m) for m in members]
+    torch.manual_seed(7)
+    plain = policy.predict_action_chunk(dict(batch), **guidance)
+    torch.manual_seed(7)
+    noise = policy.model.sample_noise((1, policy.config.chunk_size, policy.config.max_action_dim), "cpu")
+    chunks = [plain]
+    for m in members:  # each member as RTC would call it, were it the deployed policy
+        guided_copy = copy.deepcopy(m)
+        guided_copy.config.rtc_config = RTCConfig()
+        guided_copy.init_rtc_processor()
+        chunks.append(guided_copy.predict_action_chunk(dict(batch), noise=noise, **guidance))
+    ensemble = Ensemble(policy, members)
+    expected = ensemble.variance_score(torch.stack(chunks)).numpy()
+    for asynchronous in (False, True):
+        tap = RTCTap(policy, ensemble, AsyncMonitor(ensemble) if asynchronous else None)
+        tap.attach()
+        try:
+            torch.manual_seed(7)
+            monitored = policy.predict_action_chunk(dict(batch), **guidance)
+            (u, _), = tap.take_stamped(wait=True)
+        finally:
+            tap.release()
+        assert torch.equal(monitored, plain)
+        torch.testing.assert_close(u, expected, rtol=1e-5, atol=0)
+        assert all(m.config.rtc_config is None and m.rtc_processor is None and m.model.rtc_processor is None
+                   for m in members)
+    unguided = ensemble.variance_score(torch.stack(
+        [plain, *(m.predict_action_chunk(dict(batch), noise=noise) for m in members)])).numpy()
+    assert abs(float(unguided[0]) - float(expected[0])) > 1e-3 * float(expected[0])  # the guidance mattered
+    for m, b in zip(members, before):
+        assert_same_weights(m, b)
+
+
 @pytest.mark.parametrize("kind", ["pi0", "pi05"])
 def test_pi_under_rtc_executes_rtcs_chunk_and_every_variant_is_guided(kind):
     """pi0 / pi0.5 (shrunken lerobot classes): the same guarantees through their predict_action_chunk."""
