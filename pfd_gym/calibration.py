@@ -64,6 +64,11 @@ ADDED_SETTINGS: dict[str, Any] = {"aggregate": "padded_mean", "reduce": "mean", 
                                   "baseline": None}
 
 
+#: settings checked only where the record has them: a record written before they existed cannot say
+#: (``fitted_on``, the digest of a fitted monitor's reference or labelled set)
+CHECKED_WHEN_RECORDED = ("fitted_on",)
+
+
 @dataclass
 class CalibrationRecord:
     """A threshold together with what it was calibrated for; saved as JSON.
@@ -120,6 +125,7 @@ class CalibrationRecord:
         exempt = set(current.get("calibration_exempt", ())) | set(self.monitor.get("calibration_exempt", ()))
         exempt.add("calibration_exempt")
         keys = (set(current) | set(self.monitor)) - exempt
+        keys -= {k for k in CHECKED_WHEN_RECORDED if k not in self.monitor}
         recorded = {k: self.monitor.get(k, ADDED_SETTINGS.get(k)) for k in keys}
         now = {k: current.get(k, ADDED_SETTINGS.get(k)) for k in keys}
         diff = {k: (recorded[k], now[k]) for k in sorted(keys) if recorded[k] != now[k]}
@@ -129,6 +135,13 @@ class CalibrationRecord:
                 f"calibration record was made for a policy with other weights (fingerprint {calibrated}, this "
                 f"policy {now}): a threshold belongs to one checkpoint. Recalibrate on successful in-distribution "
                 f"rollouts of this policy"
+            )
+        if "fitted_on" in diff:
+            calibrated, now = diff["fitted_on"]
+            raise ValueError(
+                f"calibration record was made with a {current.get('name')} fitted on other data (digest {calibrated}, "
+                f"this monitor's {now}): its threshold belongs to the reference (or labelled) set it learned from. "
+                f"Fit the monitor on that set (the same --monitor.reference / --monitor.labelled) or recalibrate"
             )
         if diff:
             lines = ", ".join(f"{k}: calibrated {a!r}, now {b!r}" for k, (a, b) in diff.items())

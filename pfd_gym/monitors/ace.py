@@ -202,7 +202,7 @@ class ACE(Sampling):
         pts = torch.cat(parts).numpy()
         self.reference_range_ = pts.max(axis=0) - pts.min(axis=0)
         self.cell_size_ = ace_cell_size(pts, self.cell_fraction)
-        self._fitted_on_policy()
+        self._fitted_on_policy(reference)
         return self
 
     @torch.no_grad()

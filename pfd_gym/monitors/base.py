@@ -7,6 +7,7 @@ import weakref
 from abc import ABC, abstractmethod
 from typing import Any
 
+import numpy as np
 import torch
 from sklearn.base import BaseEstimator
 from sklearn.exceptions import NotFittedError
@@ -41,6 +42,39 @@ def weights_fingerprint(module: nn.Module) -> str:
     value = digest.hexdigest()
     _FINGERPRINTS[module] = (key, value)
     return value
+
+
+def data_digest(data) -> str:
+    """A short hash of what a monitor was fitted on: recorded rollouts (every input, outcome, seed and meta)
+    or arrays (embeddings, labels); equal data, equal digest, on any machine."""
+    digest = hashlib.blake2b(digest_size=12)
+
+    def feed(value) -> None:
+        if hasattr(value, "rollouts"):  # a ReferenceSet
+            value = value.rollouts
+        if hasattr(value, "inferences"):  # a RecordedRollout
+            feed([value.inferences, value.success, value.seed, value.meta])
+        elif hasattr(value, "batch") and hasattr(value, "noise"):  # a RecordedInference
+            feed([value.batch, value.noise])
+        elif isinstance(value, torch.Tensor | np.ndarray):
+            t = torch.as_tensor(np.ascontiguousarray(value)) if isinstance(value, np.ndarray) else value
+            t = t.detach().cpu().contiguous()
+            digest.update(f"tensor|{t.dtype}|{tuple(t.shape)}|".encode())
+            digest.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        elif isinstance(value, dict):
+            digest.update(f"dict|{len(value)}|".encode())
+            for k in sorted(value, key=str):
+                feed(str(k))
+                feed(value[k])
+        elif isinstance(value, list | tuple):
+            digest.update(f"list|{len(value)}|".encode())
+            for v in value:
+                feed(v)
+        else:
+            digest.update(f"{type(value).__name__}|{value!r}|".encode())
+
+    feed(data)
+    return digest.hexdigest()
 
 
 def describe_policy(policy: nn.Module) -> dict[str, Any]:
@@ -215,9 +249,11 @@ class Monitor(BaseEstimator, ABC):
     def fit(self, reference) -> "Monitor":
         return self
 
-    def _fitted_on_policy(self) -> None:
-        """Called at the end of ``fit``: remember which weights the learned state belongs to."""
+    def _fitted_on_policy(self, data=None) -> None:
+        """Called at the end of ``fit``: remember which weights, and which data, the learned state belongs to."""
         self.policy_weights_ = weights_fingerprint(self.policy)
+        if data is not None:
+            self.fitted_on_ = data_digest(data)
 
     def fitted_state(self) -> dict[str, Any]:
         """What ``fit`` learned (the attributes ending with ``_``), to store and load elsewhere."""
@@ -244,14 +280,17 @@ class Monitor(BaseEstimator, ABC):
 
         The parameters (``get_params()`` less the policy), the policy's type
         and a fingerprint of its weights: a threshold belongs to one
-        checkpoint.
+        checkpoint; for a fitted monitor also ``fitted_on``, the digest of the
+        reference (or labelled) set it was fitted on (`data_digest`).
         """
         params = {k: _jsonable(v) for k, v in self.get_params(deep=False).items() if k != "policy"}
+        fitted = {"fitted_on": self.fitted_on_} if hasattr(self, "fitted_on_") else {}
         return {
             "name": self.name,
             "policy_type": policy_type(self.policy),
             "weights": weights_fingerprint(self.policy),
             **params,
+            **fitted,  # a fitted monitor's threshold belongs to the data it learned from
             "calibration_exempt": list(self.calibration_exempt),
         }
 
@@ -298,7 +337,7 @@ class VarianceMonitor(Monitor):
         if not parts:
             raise ValueError("the reference set holds no inference")
         self.action_spread_ = action_spread(torch.cat([p.reshape(-1, p.shape[-1]) for p in parts]))
-        self._fitted_on_policy()
+        self._fitted_on_policy(reference)
         return self
 
     def _check_ready(self) -> None:

@@ -101,7 +101,7 @@ class PCAKMeans(EmbeddingMonitor):
     Example (``policy``, ``batch`` and ``reference`` as for :class:`~pfd_gym.monitors.ACE`):
         >>> monitor = PCAKMeans(policy, n_components=2, n_clusters=2).fit(reference)
         >>> sorted(k for k in vars(monitor) if k.endswith("_") and not k.startswith("_"))
-        ['kmeans_', 'pca_', 'policy_weights_']
+        ['fitted_on_', 'kmeans_', 'pca_', 'policy_weights_']
         >>> chunk, u = monitor.predict(batch)
         >>> bool(u[0] >= 0)
         True
@@ -118,7 +118,9 @@ class PCAKMeans(EmbeddingMonitor):
         self.seed = int(seed)
 
     def fit(self, reference) -> "PCAKMeans":
-        return self.fit_embeddings(self.reference_embeddings(reference))
+        self.fit_embeddings(self.reference_embeddings(reference))
+        self._fitted_on_policy(reference)  # the recorded inputs, not their embeddings (a machine's last bits)
+        return self
 
     def fit_embeddings(self, e: np.ndarray) -> "PCAKMeans":
         if len(e) < self.n_clusters:
@@ -127,7 +129,7 @@ class PCAKMeans(EmbeddingMonitor):
             self.pca_ = PCA(n_components=min(self.n_components, *e.shape), random_state=self.seed).fit(e)
             self.kmeans_ = KMeans(n_clusters=self.n_clusters, n_init=10, random_state=self.seed).fit(
                 self.pca_.transform(e))
-        self._fitted_on_policy()
+        self._fitted_on_policy(e)
         return self
 
     def score_embeddings(self, e: np.ndarray) -> np.ndarray:
@@ -169,12 +171,14 @@ class RND(EmbeddingMonitor):
         self.epochs, self.lr, self.batch_size, self.seed = int(epochs), float(lr), int(batch_size), int(seed)
 
     def fit(self, reference) -> "RND":
-        return self.fit_embeddings(self.reference_embeddings(reference))
+        self.fit_embeddings(self.reference_embeddings(reference))
+        self._fitted_on_policy(reference)  # the recorded inputs, not their embeddings (a machine's last bits)
+        return self
 
     def fit_embeddings(self, e: np.ndarray) -> "RND":
         with one_thread():
             self._fit(torch.as_tensor(e, dtype=torch.float64))
-        self._fitted_on_policy()
+        self._fitted_on_policy(e)
         return self
 
     def _fit(self, x: torch.Tensor) -> None:

@@ -78,7 +78,9 @@ class LearnedDetector(EmbeddingMonitor):
             raise ValueError(f"the learned detector needs each rollout's outcome; rollouts {unlabelled} have none")
         embeddings = [np.concatenate([self.embed(b, z)[1].cpu().numpy() for b, z in r.batches()]) for r in train]
         tasks = [str(r.meta["task"]) for r in train if "task" in r.meta]
-        return self.fit_embedded(embeddings, [bool(r.success) for r in train], tasks)
+        self.fit_embedded(embeddings, [bool(r.success) for r in train], tasks)
+        self._fitted_on_policy(train)  # the recorded inputs it trained on, not their embeddings
+        return self
 
     def fit_embedded(self, embeddings, successes, tasks=(), extra=None) -> "LearnedDetector":
         """Fit on rollouts already embedded: one (T, D) array of e_t per rollout and its outcome.
@@ -112,7 +114,7 @@ class LearnedDetector(EmbeddingMonitor):
         with one_thread():
             self._fit(x, y)
         self.train_tasks_ = sorted(set(map(str, tasks)))
-        self._fitted_on_policy()
+        self._fitted_on_policy([list(embeddings), list(successes), list(map(str, tasks)), extra])
         return self
 
     def _fit(self, x: torch.Tensor, y: torch.Tensor) -> None:

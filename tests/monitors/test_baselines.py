@@ -221,3 +221,56 @@ def test_the_wrapper_takes_any_monitor_with_its_prefix(smolvla, monitor):
     assert {f"{p}_score", f"{p}_raw_score", f"{p}_alarm", f"{p}_inference"} <= set(infos[-1])
     assert f"{p}_episode" in infos[-1] and math.isfinite(infos[-1][f"{p}_score"])
     env.close()
+
+
+# ---- a fitted monitor's threshold belongs to the data it was fitted on
+FITTED = {"pca_kmeans": {"n_components": 3, "n_clusters": 2}, "rnd": {"epochs": 2}, "ace": {"scale": 0.01},
+          "pfd": {"sigma": 0.5, "reduce": "normalized"}, "learned": {"epochs": 2}}
+
+
+@pytest.mark.parametrize("name", list(FITTED))
+def test_a_record_of_a_fitted_monitor_is_refused_for_a_fit_on_other_data(smolvla, reference, name, tmp_path):
+    from dataclasses import replace
+
+    from pfd_gym.calibration import CalibrationRecord
+
+    policy, batch = smolvla
+
+    def fitted(ref):
+        m = make_monitor(name, policy, **FITTED[name])
+        if getattr(m, "needs_failure_labels", False):
+            return m.fit([replace(r, success=i % 2 == 0) for i, r in enumerate(ref.rollouts)])
+        return m.fit(ref)
+
+    first = fitted(reference)
+    assert len(first.settings()["fitted_on"]) == 24
+    path = CalibrationRecord.from_scores(range(1, 20), 0.05, first.settings()).save(tmp_path / "c.json")
+    # the same set read back from disk: the same digest, the record holds
+    CalibrationRecord.load(path, monitor=fitted(ReferenceSet.load(reference.save(tmp_path / "ref.pt"))))
+    other = _record(policy, batch, seed=5)  # other recorded inputs, the same sizes
+    with pytest.raises(ValueError, match=f"made with a {name} fitted on other data"):
+        CalibrationRecord.load(path, monitor=fitted(other))
+    # a record written before the digest existed is checked as before
+    old = dict(first.settings())
+    del old["fitted_on"]
+    old_path = CalibrationRecord.from_scores(range(1, 20), 0.05, old).save(tmp_path / "old.json")
+    CalibrationRecord.load(old_path, monitor=fitted(other))
+
+
+def test_the_data_digest_sees_inputs_outcomes_and_tasks_and_not_the_objects(smolvla, reference):
+    from dataclasses import replace
+
+    from pfd_gym.monitors.base import data_digest
+
+    rollouts = list(reference.rollouts)
+    d = data_digest(reference)
+    assert d == data_digest(rollouts) == data_digest([replace(r) for r in rollouts])
+    assert d != data_digest(rollouts[::-1])
+    assert d != data_digest([replace(rollouts[0], success=False), *rollouts[1:]])
+    assert d != data_digest([replace(rollouts[0], meta={"task": "drawer-open-v3"}), *rollouts[1:]])
+    first = rollouts[0].inferences[0]
+    image = first.batch["observation.image"].clone()
+    image.view(-1)[0] += 1e-6  # one pixel, by the smallest step
+    changed = replace(rollouts[0], inferences=[replace(first, batch={**first.batch, "observation.image": image}),
+                                                *rollouts[0].inferences[1:]])
+    assert d != data_digest([changed, *rollouts[1:]])
