@@ -88,21 +88,45 @@ def test_the_shipped_policy_loads_its_shipped_members_by_default():
 TASKS = ("task_a", "task_b", "task_c")
 
 
-@pytest.fixture(scope="module")
-def labelled(tmp_path_factory):
-    """A tiny SmolVLA's labelled set: 4 rollouts of each of three tasks, two of them failed, as a run writes it."""
-    policy, pre = tiny_smolvla_and_preprocessor()
+def _labelled_set(policy, pre, directory, offset=0):
+    """4 rollouts of each of three tasks, two of them failed, as a run writes them (``offset``: other scenes)."""
     recorder = InputRecorder(policy)
     rollouts = []
     for j, task in enumerate(TASKS):
         for r in range(4):
             recorder.reset(seed=10 * j + r)
             for t in range(2):
-                recorder.predict(_policy_batch(pre, _observation(1, seed=100 * j + 10 * r + t)))
+                recorder.predict(_policy_batch(pre, _observation(1, seed=offset + 100 * j + 10 * r + t)))
             rollouts.append(recorder.finish(success=r % 2 == 0, task=task))
-    directory = tmp_path_factory.mktemp("labelled")
     save_rollouts(rollouts, directory / LABELLED_FILE)
-    return policy, directory
+    return directory
+
+
+@pytest.fixture(scope="module")
+def labelled(tmp_path_factory):
+    """A tiny SmolVLA's labelled set: 4 rollouts of each of three tasks, two of them failed, as a run writes it."""
+    policy, pre = tiny_smolvla_and_preprocessor()
+    return policy, _labelled_set(policy, pre, tmp_path_factory.mktemp("labelled"))
+
+
+def test_a_learned_detectors_record_is_refused_for_a_labelled_set_with_the_same_tasks_and_other_episodes(
+        labelled, tmp_path):
+    from pfd_gym.calibration import CalibrationRecord
+
+    policy, directory = labelled
+    session = MonitorSession(MonitorConfig(type="learned", labelled=str(directory), heldout_tasks="task_c"))
+    (monitor,) = session.monitors(policy).values()
+    record = CalibrationRecord.from_scores(range(1, 20), 0.05, session.calibration_settings(monitor))
+    path = record.save(tmp_path / "cal.json")
+    again = MonitorSession(MonitorConfig(type="learned", labelled=str(directory), heldout_tasks="task_c",
+                                         calibration=str(path)))
+    assert again.monitors(policy) and again.threshold == 19
+    _, pre = tiny_smolvla_and_preprocessor()
+    other = _labelled_set(policy, pre, tmp_path / "other", offset=5000)
+    refused = MonitorSession(MonitorConfig(type="learned", labelled=str(other), heldout_tasks="task_c",
+                                           calibration=str(path)))
+    with pytest.raises(ValueError, match="made with a learned fitted on other data"):
+        refused.monitors(policy)  # the same training tasks (task_a, task_b), other episodes
 
 
 def test_the_learned_detector_never_trains_on_the_evaluated_or_held_out_tasks(labelled):
