@@ -155,7 +155,7 @@ class AsyncMonitor:
     Args:
         monitor: a monitor that can act before it scores (``defers_score``):
             `PFD` (``exact_base=True`` or ``mode="sequential"``), `Sampling`, `ACE`,
-            `Ensemble` (whose worker runs the members' passes).
+            `ActivationNoise`, `STAC`, `Ensemble` (whose worker runs the members' passes).
         max_pending: how many earlier inferences may still be scoring while a
             new chunk is computed; beyond that ``predict`` waits for the oldest
             first.  1 (default) lets the worker finish inference t while the
@@ -204,7 +204,8 @@ class AsyncMonitor:
             )
             raise ValueError(
                 f"{type(monitor).__name__} cannot return the executed chunk before scoring{hint}; "
-                f"asynchronous monitoring needs PFD, Sampling, ACE or Ensemble"
+                f"asynchronous monitoring needs one that acts before it scores (PFD, Sampling, ACE, "
+                f"ActivationNoise, STAC or Ensemble)"
             )
         if max_pending < 0:
             raise ValueError(f"max_pending must be >= 0, got {max_pending}")
