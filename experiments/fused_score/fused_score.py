@@ -35,20 +35,25 @@ def _combine(op, *parts: dict) -> dict:
     return {n: [op(*rows) for rows in zip(*(p[n] for p in parts))] for n in parts[0]}
 
 
-def main(argv: list[str] | None = None) -> dict:
+def stored_runs(argv: list[str] | None, methods=METHODS):
+    """(config, run, its `RelativeScores`, {method: spec}) of each policy of a pfd-bench run's stored files."""
     args = build_parser().parse_args(argv)
     cfg = config_from_args(args)
     bench = Bench(cfg, args.out, workers=args.workers, progress=not args.quiet)
     bench.prepare()
     bench.record()
-    out = {}
     for run in bench.runs:
         bench.make_sets(run)
         sigma, _ = bench.choose_sigma(run)
-        spec = {m: bench.spec(run, m, sigma=sigma) for m in METHODS}
+        spec = {m: bench.spec(run, m, sigma=sigma) for m in methods}
         bench.ensure_scores(run, list(spec.values()), ["reference", "calibration", *bench.eval_shifts(run)],
                             f"score {run.name}")
-        rel = RelativeScores(bench, run)
+        yield cfg, run, RelativeScores(bench, run), spec
+
+
+def main(argv: list[str] | None = None) -> dict:
+    out = {}
+    for cfg, run, rel, spec in stored_runs(argv):
         names = [*rel.shifts, *rel.mixes]
         sets = ["calibration", *names]
         agg = parse_variant(VARIANT)[1]
