@@ -132,6 +132,7 @@ class RTCTap(PolicyTap):
         self.others = [m for m in self.monitor.scoring_modules() if m is not policy]
         for other in self.others:
             check_rtc_policy(other)
+        self._guided = [policy, *self.others]  # whose sample_actions get the guidance
         self._others_rtc: list = []
         self.lock = threading.RLock()
         self._handoff = threading.Lock()
@@ -151,7 +152,6 @@ class RTCTap(PolicyTap):
         for other in self.others:
             other.config.rtc_config = self.policy.config.rtc_config
             other.init_rtc_processor()
-        policies = [self.policy, *self.others]
 
         def rtc_chunk(batch, noise=None, **kwargs):
             guidance = {k: kwargs.pop(k) for k in RTC_KWARGS if k in kwargs}
@@ -159,7 +159,7 @@ class RTCTap(PolicyTap):
                 generation, start = self.generation, len(self.pending)
                 self._guidance = guidance
                 try:
-                    with guided(policies, guidance):
+                    with guided(self._guided, guidance):
                         chunk = inner(batch, noise, **kwargs)
                 finally:
                     self._guidance = {}
@@ -179,14 +179,13 @@ class RTCTap(PolicyTap):
         """The asynchronous mode: the score callable the worker runs enters the same guidance."""
         monitor = self.monitor
         split = monitor.predict_split
-        policies = [self.policy, *self.others]
 
         def predict_split(batch, noise=None):
             chunk, score = split(batch, noise)
             guidance = self._guidance  # this inference's (set under the lock by rtc_chunk)
 
             def guided_score():
-                with guided(policies, guidance):
+                with guided(self._guided, guidance):
                     return score()
 
             return chunk, guided_score

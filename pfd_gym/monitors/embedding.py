@@ -91,6 +91,21 @@ class EmbeddingMonitor(Monitor):
         chunk, e = self.embed(batch, noise)
         return chunk, torch.as_tensor(self.score_embeddings(e.cpu().numpy()), dtype=torch.float32)
 
+    def fit(self, reference) -> "EmbeddingMonitor":
+        """Fit on the reference set's embeddings; the fitted state belongs to its recorded inputs."""
+        self._learn(self.reference_embeddings(reference))
+        self._fitted_on_policy(reference)  # the recorded inputs, not their embeddings (a machine's last bits)
+        return self
+
+    def fit_embeddings(self, e: np.ndarray) -> "EmbeddingMonitor":
+        """Fit on embeddings (N, D) already computed (pfd-bench reads them from its files)."""
+        self._learn(e)
+        self._fitted_on_policy(e)
+        return self
+
+    def _learn(self, e: np.ndarray) -> None:
+        raise NotImplementedError(f"{type(self).__name__} does not fit on bare embeddings")
+
     def score_embeddings(self, e: np.ndarray) -> np.ndarray:
         raise NotImplementedError
 
@@ -117,20 +132,13 @@ class PCAKMeans(EmbeddingMonitor):
         self.n_clusters = int(n_clusters)
         self.seed = int(seed)
 
-    def fit(self, reference) -> "PCAKMeans":
-        self.fit_embeddings(self.reference_embeddings(reference))
-        self._fitted_on_policy(reference)  # the recorded inputs, not their embeddings (a machine's last bits)
-        return self
-
-    def fit_embeddings(self, e: np.ndarray) -> "PCAKMeans":
+    def _learn(self, e: np.ndarray) -> None:
         if len(e) < self.n_clusters:
             raise ValueError(f"{len(e)} reference embeddings are fewer than n_clusters={self.n_clusters}")
         with one_thread():  # PCA's LAPACK and KMeans' OpenMP loops give thread-count-dependent last bits
             self.pca_ = PCA(n_components=min(self.n_components, *e.shape), random_state=self.seed).fit(e)
             self.kmeans_ = KMeans(n_clusters=self.n_clusters, n_init=10, random_state=self.seed).fit(
                 self.pca_.transform(e))
-        self._fitted_on_policy(e)
-        return self
 
     def score_embeddings(self, e: np.ndarray) -> np.ndarray:
         self.check_is_fitted()
@@ -170,16 +178,9 @@ class RND(EmbeddingMonitor):
         self.predictor_sizes = tuple(int(s) for s in predictor_sizes)
         self.epochs, self.lr, self.batch_size, self.seed = int(epochs), float(lr), int(batch_size), int(seed)
 
-    def fit(self, reference) -> "RND":
-        self.fit_embeddings(self.reference_embeddings(reference))
-        self._fitted_on_policy(reference)  # the recorded inputs, not their embeddings (a machine's last bits)
-        return self
-
-    def fit_embeddings(self, e: np.ndarray) -> "RND":
+    def _learn(self, e: np.ndarray) -> None:
         with one_thread():
             self._fit(torch.as_tensor(e, dtype=torch.float64))
-        self._fitted_on_policy(e)
-        return self
 
     def _fit(self, x: torch.Tensor) -> None:
         g = torch.Generator().manual_seed(self.seed)

@@ -78,7 +78,7 @@ class LearnedDetector(EmbeddingMonitor):
             raise ValueError(f"the learned detector needs each rollout's outcome; rollouts {unlabelled} have none")
         embeddings = [np.concatenate([self.embed(b, z)[1].cpu().numpy() for b, z in r.batches()]) for r in train]
         tasks = [str(r.meta["task"]) for r in train if "task" in r.meta]
-        self.fit_embedded(embeddings, [bool(r.success) for r in train], tasks)
+        self._fit_embedded(embeddings, [bool(r.success) for r in train], tasks)
         self._fitted_on_policy(train)  # the recorded inputs it trained on, not their embeddings
         return self
 
@@ -92,6 +92,11 @@ class LearnedDetector(EmbeddingMonitor):
         detector fitted with them scores only through `score_features` (``predict`` has no such
         inputs to give it).
         """
+        self._fit_embedded(embeddings, successes, tasks, extra)
+        self._fitted_on_policy([list(embeddings), list(successes), list(map(str, tasks)), extra])
+        return self
+
+    def _fit_embedded(self, embeddings, successes, tasks, extra=None) -> None:
         if len(embeddings) != len(successes):
             raise ValueError(f"{len(embeddings)} embedded rollouts but {len(successes)} outcomes")
         leaked = sorted(set(map(str, tasks)) & set(self.heldout_tasks))
@@ -114,8 +119,6 @@ class LearnedDetector(EmbeddingMonitor):
         with one_thread():
             self._fit(x, y)
         self.train_tasks_ = sorted(set(map(str, tasks)))
-        self._fitted_on_policy([list(embeddings), list(successes), list(map(str, tasks)), extra])
-        return self
 
     def _fit(self, x: torch.Tensor, y: torch.Tensor) -> None:
         self.mean_, self.std_ = x.mean(0), x.std(0, correction=0).clamp_min(1e-6)

@@ -67,6 +67,23 @@ def explicit_variants(policy, pfd, batch, noise, guidance):
     return torch.stack(chunks)
 
 
+def monitored_rtc_call(policy, monitor, batch, guidance, seed, asynchronous):
+    """(the chunk, u) of one RTC call through an attached RTCTap, released afterwards."""
+    from lerobot_env_pfd_gym.rtc import RTCTap
+
+    from pfd_gym.monitors import AsyncMonitor
+
+    tap = RTCTap(policy, monitor, AsyncMonitor(monitor) if asynchronous else None)
+    tap.attach()
+    try:
+        torch.manual_seed(seed)
+        chunk = policy.predict_action_chunk(dict(batch), **guidance)
+        (u, _), = tap.take_stamped(wait=True)
+    finally:
+        tap.release()
+    return chunk, u
+
+
 def make_pfd(policy, episode=3):
     from pfd_gym.monitors import PFD
 
@@ -115,9 +132,8 @@ def test_the_executed_chunk_is_rtcs_own_bitwise_and_the_variants_run_the_same_gu
 
 def test_an_ensembles_members_run_rtcs_guided_sampling_too_and_get_their_own_config_back(rtc_policy):
     from lerobot.policies.rtc.configuration_rtc import RTCConfig
-    from lerobot_env_pfd_gym.rtc import RTCTap
 
-    from pfd_gym.monitors import AsyncMonitor, Ensemble
+    from pfd_gym.monitors import Ensemble
     from pfd_gym.policies import make_policy_from_config, tiny_smolvla_config
 
     policy, batch = rtc_policy
@@ -138,14 +154,7 @@ def test_an_ensembles_members_run_rtcs_guided_sampling_too_and_get_their_own_con
     ensemble = Ensemble(policy, members)
     expected = ensemble.variance_score(torch.stack(chunks)).numpy()
     for asynchronous in (False, True):
-        tap = RTCTap(policy, ensemble, AsyncMonitor(ensemble) if asynchronous else None)
-        tap.attach()
-        try:
-            torch.manual_seed(7)
-            monitored = policy.predict_action_chunk(dict(batch), **guidance)
-            (u, _), = tap.take_stamped(wait=True)
-        finally:
-            tap.release()
+        monitored, u = monitored_rtc_call(policy, ensemble, batch, guidance, 7, asynchronous)
         assert torch.equal(monitored, plain)
         torch.testing.assert_close(u, expected, rtol=1e-5, atol=0)
         assert all(m.config.rtc_config is None and m.rtc_processor is None and m.model.rtc_processor is None
@@ -211,24 +220,12 @@ def test_guidance_is_repeated_per_variant_row_and_passed_verbatim_to_the_engines
 
 
 def test_async_mode_under_rtc_gives_the_same_chunk_and_score(rtc_policy):
-    from lerobot_env_pfd_gym.rtc import RTCTap
-
-    from pfd_gym.monitors import AsyncMonitor
-
     policy, batch = rtc_policy
     guidance = guidance_for(policy, delay=1, seed=5)
     results = []
     for asynchronous in (False, True):
         pfd = make_pfd(policy, episode=4)
-        tap = RTCTap(policy, pfd, AsyncMonitor(pfd) if asynchronous else None)
-        tap.attach()
-        try:
-            torch.manual_seed(11)
-            chunk = policy.predict_action_chunk(dict(batch), **guidance)
-            (u, _), = tap.take_stamped(wait=True)
-        finally:
-            tap.release()
-        results.append((chunk, u))
+        results.append(monitored_rtc_call(policy, pfd, batch, guidance, 11, asynchronous))
         assert "predict_split" not in vars(pfd)
     (c0, u0), (c1, u1) = results
     assert torch.equal(c0, c1) and np.array_equal(u0, u1) and u0[0] > 0
