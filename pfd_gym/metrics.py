@@ -114,7 +114,8 @@ def summarize(score_traces, failed, threshold: float) -> dict[str, float | int]:
 # ---------------------------------------------------------------- length-controlled AUROC (item 10)
 
 
-def matched_auroc(traces, failed, groups, window: int | None = 5, aggregate: str = "padded_mean") -> float:
+def matched_auroc(traces, failed, groups, window: int | None = 5, aggregate: str = "padded_mean",
+                  weights=None) -> float:
     """Length-matched AUROC (docs/method.md, item 10): failures are the positive class.
 
     ``traces`` are the **raw** u_t traces of the evaluation rollouts, as
@@ -143,6 +144,11 @@ def matched_auroc(traces, failed, groups, window: int | None = 5, aggregate: str
     uninformative score below 1/2.  In pfd-bench every failure runs to the
     time limit, so there are no such pairs.
 
+    ``weights`` (one per rollout, >= 0) weigh the pair (f, s) by w_f * w_s:
+    the mean over a population in which a rollout of weight w is w times as
+    common as one of weight 1 (e.g. the deployment mix at another share of
+    shifted rollouts, `pfd_gym.bench.relative.share_weights`).
+
     Example: two failures and two successes of one task, given as U_t traces:
         >>> f1, f2 = [0.1, 0.3, 0.2, 0.9], [0.3, 0.4]
         >>> s1, s2 = [0.2, 0.4, 0.1], [0.4, 0.2, 0.6, 0.1, 0.1]
@@ -151,17 +157,24 @@ def matched_auroc(traces, failed, groups, window: int | None = 5, aggregate: str
         0.375
         >>> auroc([0.9, 0.4, 0.4, 0.6], [1, 1, 0, 0])  # the ordinary AUROC of the same U_max
         0.625
+        >>> # s2 three times as common as s1: (1 * 0 + 3 * 1 + 1 * 1/2 + 3 * 0) / (1 + 3 + 1 + 3)
+        >>> matched_auroc([f1, f2, s1, s2], [1, 1, 0, 0], ["a"] * 4, window=None, weights=[1, 1, 1, 3])
+        0.4375
     """
     running, lengths, failed, groups = _running_maxima(traces, failed, groups, window, aggregate)
     if not len(lengths):
         return float("nan")
+    w = np.ones(len(lengths)) if weights is None else np.asarray(weights, dtype=float).ravel()
+    if len(w) != len(lengths) or (w < 0).any():
+        raise ValueError(f"weights must be {len(lengths)} non-negative numbers, one per rollout")
     peak = running[np.arange(len(lengths)), lengths - 1]
-    total, pairs = 0.0, 0
+    total, pairs = 0.0, 0.0
     for fails, succs in _pairs(failed, groups):
         fail_max = running[fails[:, None], lengths[succs][None, :] - 1]  # (failures, successes): max_{t <= L_s} U^f
         succ_max = peak[succs][None, :]
-        total += float((fail_max > succ_max).sum() + 0.5 * (fail_max == succ_max).sum())
-        pairs += fail_max.size
+        pair_w = w[fails][:, None] * w[succs][None, :]
+        total += float((pair_w * ((fail_max > succ_max) + 0.5 * (fail_max == succ_max))).sum())
+        pairs += float(pair_w.sum())
     return total / pairs if pairs else float("nan")
 
 

@@ -42,6 +42,10 @@ def _ints(text: str) -> list[int]:
     return [int(t) for t in _csv(text)] if text.strip().lower() not in ("", "none") else []
 
 
+def _floats(text: str) -> list[float]:
+    return [float(t) for t in _csv(text)] if text.strip().lower() not in ("", "none") else []
+
+
 def _names(text: str) -> list[str]:
     return _csv(text) if text.strip().lower() not in ("", "none") else []
 
@@ -155,6 +159,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "'none' for none)")
     p.add_argument("--deployment-mix", action=argparse.BooleanOptionalAction, default=None,
                    help="the table that pools the none set with the shifted sets (default on)")
+    p.add_argument("--mix-shares", type=_floats,
+                   help="also weigh each mix to these shares of shifted rollouts, e.g. 0.1,0.25 (default 0.1: a "
+                        "stream that is mostly familiar; 'none' for none)")
     p.add_argument("--monitor-seed", type=int)
     p.add_argument("--label-rule", choices=("env", "seed_parity"),
                    help="seed_parity: fake labels for untrained policies (protocol tests only)")
@@ -183,6 +190,7 @@ _FIELDS = {
     "aggregate": "aggregate", "aggregate_ablation": "aggregate_ablation", "reduce_ablation": "reduce_ablation",
     "target_ablation": "target_ablation", "noise_sigma": "noise_sigma",
     "baseline_variants": "baseline_variants", "deployment_mix": "deployment_mix",
+    "mix_shares": "mix_shares",
     "learned_inputs": "learned_inputs", "ensemble_members": "ensemble_members",
 }
 

@@ -147,6 +147,8 @@ class BenchConfig:
     label_rule: str = "env"
     # the deployment mix (docs/method.md item 11): none pooled with each shifted set and with all of them
     deployment_mix: bool = True
+    # each mix also weighed to these shares of shifted rollouts (a stream that is mostly familiar; relative.share_weights)
+    mix_shares: list[float] = field(default_factory=lambda: [0.1])
     # baseline-relative scores (docs/method.md item 12, pfd_gym.bench.relative): BY:FORM:AGGREGATE variants, the
     # first the main one (intervals, null ranges, p-values); [] for none
     baseline_variants: list[str] = field(default_factory=list)
@@ -188,6 +190,8 @@ class BenchConfig:
             check_option("reduce", value, REDUCTIONS)
         for value in self.target_ablation:
             check_option("target_ablation", value, target_set_names())
+        if any(not 0 < share < 1 for share in self.mix_shares):
+            raise ValueError(f"mix_shares must be fractions between 0 and 1 (exclusive), got {self.mix_shares}")
         if self.baseline_variants:
             from .relative import parse_variant
 

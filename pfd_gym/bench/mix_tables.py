@@ -112,6 +112,49 @@ def relative_table(run: dict, methods: list[str]) -> str | None:
     return "\n".join(lines)
 
 
+def share_table(run: dict, methods: list[str], share: str) -> str | None:
+    """Every method's matched AUROC [95%] on the mixes weighed to ``share`` shifted, paper's and relative."""
+    mix = run.get("deployment_mix")
+    if not mix or not any(share in e.get("at_share", {}) for e in mix["methods"].values()):
+        return None
+    rel = run.get("baseline_relative") or {}
+    main = rel.get("main")
+    relative = rel.get("variants", {}).get(main, {})
+    names = [n for n in ordered(mix["sets"]) if "+" in n]
+    lines = _lines(["method", "score", *[f"{n} ({mix['sets'][n].get('failures', '?')} failures)" for n in names]])
+
+    def row(method: str, score: str, cells: dict) -> None:
+        lines.append(f"| {method} | {score} | " + " | ".join(_ci(cells[n]) if n in cells else "-" for n in names) + " |")
+
+    for m in [m for m in methods if m in mix["methods"]]:
+        row(METHOD_LABELS.get(m, m), "the paper's U_t", mix["methods"][m].get("at_share", {}).get(share, {}))
+        if share in relative.get(m, {}).get("at_share", {}):
+            row(METHOD_LABELS.get(m, m), f"`{main}`", relative[m]["at_share"][share])
+    key = f"matched_auroc_at_{share}"
+    for label, null in (("the paper's U_t", mix["controls"]["null"]), (f"`{main}`", rel.get("null"))):
+        if null and any(key in null.get(n, {}) for n in names):
+            lines.append(f"| *null* (control), mean (95% range) | {label} | " + " | ".join(
+                _null({"matched_auroc": null[n].get(key), "matched_auroc_range": null[n].get(f"{key}_range")})
+                for n in names) + " |")
+    oracle = mix["controls"][ORACLE]
+    row("*oracle shift* (control)", "1 on shifted rollouts", {n: oracle[n]["at_share"][share] for n in names
+                                                              if share in oracle[n].get("at_share", {})})
+    pv = rel.get("pvalues") or {}
+    if any(f"vs_paper_rnd_at_{share}" in pv.get(n, {}) for n in names):
+        lines.append(f"| p(PFD `{main}` > RND, the paper's U_t) | paired bootstrap | " + " | ".join(
+            fmt(pv.get(n, {}).get(f"vs_paper_rnd_at_{share}")) for n in names) + " |")
+    return "\n".join(lines)
+
+
+def shares(run: dict) -> list[str]:
+    """The shares a run weighed its mixes to, in its order."""
+    mix = run.get("deployment_mix") or {}
+    found: list[str] = []
+    for entry in mix.get("methods", {}).values():
+        found += [k for k in entry.get("at_share", {}) if k not in found]
+    return sorted(found, key=float)
+
+
 def relative_pvalues(run: dict) -> str | None:
     rel = run.get("baseline_relative") or {}
     pv = rel.get("pvalues")
@@ -214,6 +257,15 @@ def sections(run: dict, methods: list[str], variants: list[str] | None = None) -
         if t:
             out += ["The best method against the runner-up on each set (the paper's U_t of both; one-sided paired "
                     "bootstrap on the same rollouts, small: the lead is beyond sampling error).", "", t, ""]
+    for share in shares(run):
+        t = share_table(run, methods, share)
+        if t:
+            out += [f"### The deployment mix weighed to {100 * float(share):g}% shifted rollouts", "",
+                    "The same rollouts, each shifted one weighed so that shifted rollouts are "
+                    f"{100 * float(share):g}% of the whole (a stream that is mostly familiar; "
+                    "`pfd_gym.bench.relative.share_weights`): every (failure, success) pair of a task weighs the "
+                    "product of its rollouts' weights. Matched AUROC [95% bootstrap interval]; the null rows are an "
+                    "i.i.d. score through the same path.", "", t, ""]
     t = relative_table(run, methods)
     if t:
         rel = run["baseline_relative"]

@@ -6,7 +6,10 @@
   shifted rollouts, 0 on in-distribution ones: the ceiling of a pure shift
   detector).  Every rollout of the sets enters once: the share of shifted
   rollouts is the sets' (stated in ``sets``), 50% for one shift, 75% for all
-  three at the full configuration.
+  three at the full configuration.  Each mix is also weighed to the shifted
+  shares of ``mix_shares`` (``at_share``, :func:`share_weights`): the same
+  rollouts, a shifted one counting as much less as a stream that is mostly
+  familiar needs.
 - *Baseline-relative scores*: each method's raw u_t relative to the reference
   set's u_t at the same point of the task (`pfd_gym.baseline`), fitted on the
   reference set only; the threshold stays on the calibration set.  A variant
@@ -48,6 +51,30 @@ def mix_names(shifts: list[str]) -> list[str]:
     if "none" not in shifts or not shifted:
         return []
     return [f"none+{s}" for s in shifted] + (["none+all"] if len(shifted) > 1 else [])
+
+
+def share_weights(shifted, share: float) -> np.ndarray:
+    """Per-rollout weights under which shifted rollouts are ``share`` of the whole.
+
+    In-distribution rollouts weigh 1, shifted ones ``share / (1 - share) *
+    n_in / n_shifted``: the weighted matched metrics are those of a stream
+    with that share of shifted rollouts (in expectation over drawing it from
+    these sets), with every rollout used.
+
+        >>> share_weights([False, False, False, True], 0.5)  # 3 familiar, 1 shifted: the shifted one counts 3
+        array([1., 1., 1., 3.])
+    """
+    shifted = np.asarray(shifted, dtype=bool)
+    if not 0 < share < 1:
+        raise ValueError(f"a shifted share is between 0 and 1 (exclusive), got {share}")
+    n_shift = int(shifted.sum())
+    if n_shift == 0 or n_shift == len(shifted):
+        raise ValueError(f"a share needs in-distribution and shifted rollouts, got {n_shift} of {len(shifted)} shifted")
+    return np.where(shifted, share / (1 - share) * (len(shifted) - n_shift) / n_shift, 1.0)
+
+
+def share_key(share: float) -> str:
+    return f"{float(share):g}"
 
 
 def mix_parts(name: str, shifts: list[str]) -> list[str]:
@@ -156,6 +183,37 @@ class RelativeScores:
                                     n_boot=self.cfg.n_boot, seed=0)
         return [low, high]
 
+    def at_shares(self, traces: dict[str, list], aggregate: str, window: int | None = None) -> dict[str, dict]:
+        """Matched AUROC [95%] of each mix of ``traces`` weighed to every share of ``mix_shares`` (raw traces)."""
+        from ..evaluation import windowed
+        from ..metrics import bootstrap_ci, matched_auroc
+
+        def weighted(data, f, g):  # data: (U_t, weight) per rollout, so a resample keeps each rollout's weight
+            return matched_auroc([u for u, _ in data], f, g, window=None, weights=[w for _, w in data])
+
+        out: dict[str, dict] = {}
+        for share in self.cfg.mix_shares:
+            out[share_key(share)] = rows = {}
+            for name in [n for n in traces if n in self.mixes]:
+                failed, groups, shifted = self.labels(name)
+                data = list(zip(windowed(traces[name], window or self.cfg.window, aggregate),
+                                share_weights(shifted, share)))
+                est, low, high = bootstrap_ci(weighted, data, failed, groups, n_boot=self.cfg.n_boot, seed=0)
+                rows[name] = {"matched_auroc": est, "matched_auroc_ci": [low, high]}
+        return out
+
+    def share_pvalue(self, a: list, b: list, name: str, agg_a: str, agg_b: str, share: float) -> float:
+        """:meth:`pvalue` on mix ``name`` weighed to ``share``."""
+        from ..evaluation import windowed
+        from ..metrics import matched_auroc, paired_bootstrap_pvalue
+
+        failed, groups, shifted = self.labels(name)
+        w, weights = self.cfg.window, share_weights(shifted, share)
+        pack = lambda tr, agg: list(zip(windowed(tr, w, agg), weights))  # noqa: E731
+        return paired_bootstrap_pvalue(
+            lambda d, f, g: matched_auroc([u for u, _ in d], f, g, window=None, weights=[x for _, x in d]),
+            pack(a, agg_a), pack(b, agg_b), failed, groups, n_boot=self.cfg.n_boot, seed=0)
+
     def false_alarm(self, cal: list, none_traces: list, aggregate: str, window: int | None = None) -> dict | None:
         """Held-out false alarms on the ``none`` set's successes (None without any); ``window`` as in :meth:`evaluate`."""
         from ..evaluation import heldout_false_alarm_rate
@@ -179,11 +237,15 @@ class RelativeScores:
     def null_ranges(self, variant: str | None, names: list[str], draws: int) -> dict[str, dict]:
         """Mean and 2.5-97.5% range of an i.i.d. score's matched AUROC and Bal.Acc. through the same path."""
         from ..controls import null_control
+        from ..evaluation import windowed
+        from ..metrics import matched_auroc
 
         sets = ["reference", "calibration", *names]
         lengths = [u for n in sets for u in self.raw_lengths(n)]
         agg = parse_variant(variant)[1] if variant else self.cfg.aggregate
         values: dict[str, dict[str, list]] = {n: {"matched_auroc": [], "matched_balanced_accuracy": []} for n in names}
+        weights = {(n, share): share_weights(self.labels(n)[2], share) for n in names if n in self.mixes
+                   for share in self.cfg.mix_shares}
         for draw in null_control(lengths, draws, seed=0):
             raw, i = {}, 0
             for n in sets:
@@ -191,8 +253,12 @@ class RelativeScores:
                 raw[n], i = draw[i: i + k], i + k
             traces = self.relative(None, variant, ["calibration", *names], raw) if variant else raw
             for n, row in self.evaluate(traces["calibration"], {n: traces[n] for n in names}, agg, False).items():
-                for key in values[n]:
+                for key in ("matched_auroc", "matched_balanced_accuracy"):
                     values[n][key].append(row[key])
+            for (n, share), w in weights.items():
+                failed, groups, _ = self.labels(n)
+                values[n].setdefault(f"matched_auroc_at_{share_key(share)}", []).append(
+                    matched_auroc(windowed(traces[n], self.cfg.window, agg), failed, groups, window=None, weights=w))
         out = {}
         for n, per_key in values.items():
             out[n] = {}
@@ -216,8 +282,11 @@ class RelativeScores:
         oracle = {n: [np.full(m.inferences, float(s)) for m, s in zip(self.members(n), self.labels(n)[2])]
                   for n in names}
         agg = self.cfg.aggregate
-        return {"length": self.evaluate(cal, length, agg, False),
-                ORACLE: self.evaluate([np.zeros(len(c)) for c in cal], oracle, agg, True)}
+        oracle_rows = self.evaluate([np.zeros(len(c)) for c in cal], oracle, agg, True)
+        for share, rows in self.at_shares(oracle, agg).items():
+            for n, row in rows.items():
+                oracle_rows[n].setdefault("at_share", {})[share] = row
+        return {"length": self.evaluate(cal, length, agg, False), ORACLE: oracle_rows}
 
     def over_time(self, cal_raw: list, traces: dict[str, list], aggregate: str) -> dict:
         """Alarms at a time-varying threshold (`pfd_gym.calibration.functional_band`) on the same U_t.
@@ -268,7 +337,8 @@ def deployment_mix(bench, run, main: dict[str, dict]) -> dict | None:
     methods = {}
     for name, spec in main.items():
         cal = bench.raw_scores(run, spec, "calibration")
-        methods[name] = {"metrics": rel.evaluate(cal, {n: rel.raw(spec, n) for n in rel.mixes}, agg, True)}
+        traces = {n: rel.raw(spec, n) for n in rel.mixes}
+        methods[name] = {"metrics": rel.evaluate(cal, traces, agg, True), "at_share": rel.at_shares(traces, agg)}
     if "pfd" in main:  # paired p-values of "PFD's matched AUROC > X's" on each mix, as pfd_beats per shift
         ours = {n: rel.raw(main["pfd"], n) for n in rel.mixes}
         for name, spec in main.items():
@@ -329,6 +399,7 @@ def baseline_relative(bench, run, main: dict[str, dict], variants: list[str]) ->
             traces = rel.relative(spec, variant, ["calibration", *names])
             entry = {"metrics": rel.evaluate(traces["calibration"], {n: traces[n] for n in names}, agg, is_main)}
             if is_main:
+                entry["at_share"] = rel.at_shares(traces, agg)
                 kept[name] = traces
                 if "none" in names:
                     entry["false_alarm"] = rel.false_alarm(traces["calibration"], traces["none"], agg)
@@ -353,5 +424,9 @@ def baseline_relative(bench, run, main: dict[str, dict], variants: list[str]) ->
             if "rnd" in main:
                 pv[n]["vs_paper_rnd"] = rel.pvalue(ours, rel.raw(main["rnd"], n), n, main_agg, paper_agg)
                 pv[n]["vs_relative_rnd"] = rel.pvalue(ours, kept["rnd"][n], n, main_agg, main_agg)
+                if n in rel.mixes:
+                    for share in bench.config.mix_shares:
+                        pv[n][f"vs_paper_rnd_at_{share_key(share)}"] = rel.share_pvalue(
+                            ours, rel.raw(main["rnd"], n), n, main_agg, paper_agg, share)
         out["pvalues"] = pv
     return out

@@ -914,7 +914,37 @@ def test_the_mix_pools_the_none_set_with_each_shift_and_carries_the_oracle_and_t
     by_hand = np.mean([1.0 if shifted[f] > shifted[s] else 0.5 if shifted[f] == shifted[s] else 0.0 for f, s in pairs])
     assert oracle["matched_auroc"] == pytest.approx(by_hand)
     assert set(mix["controls"]) == {"length", "null", "oracle_shift"}
+    # weighed to 10% shifted, each pair weighs the product of its rollouts' weights (in-distribution 1)
+    n_in = len(run.sets["none"])
+    w = [1.0 if not s else 0.1 / 0.9 * n_in / (len(members) - n_in) for s in shifted]
+    by_hand = sum(w[f] * w[s] * (1.0 if shifted[f] > shifted[s] else 0.5 if shifted[f] == shifted[s] else 0.0)
+                  for f, s in pairs) / sum(w[f] * w[s] for f, s in pairs)
+    assert oracle["at_share"]["0.1"]["matched_auroc"] == pytest.approx(by_hand)
+    low, high = mix["methods"]["pfd"]["at_share"]["0.1"]["none+all"]["matched_auroc_ci"]
+    assert low <= mix["methods"]["pfd"]["at_share"]["0.1"]["none+all"]["matched_auroc"] <= high
+    null = mix["controls"]["null"]["none+all"]
+    assert null["matched_auroc_at_0.1"] == pytest.approx(0.5, abs=0.1) and len(null["matched_auroc_at_0.1_range"]) == 2
     assert mix["controls"]["length"]["none+all"]["matched_auroc"] == pytest.approx(0.5, abs=0.26)
+
+
+def test_share_weights_give_shifted_rollouts_the_share_and_are_checked():
+    from pfd_gym.bench import cli
+    from pfd_gym.bench.relative import share_weights
+
+    shifted = np.array([False] * 6 + [True] * 18)  # the sets' own share, 75% shifted: every weight is 1
+    np.testing.assert_allclose(share_weights(shifted, 0.75), np.ones(24))
+    w = share_weights(shifted, 0.1)
+    assert w[shifted].sum() / w.sum() == pytest.approx(0.1) and (w[~shifted] == 1).all()
+    for share, message in [(0.0, "between 0 and 1"), (1.0, "between 0 and 1")]:
+        with pytest.raises(ValueError, match=message):
+            share_weights(shifted, share)
+    with pytest.raises(ValueError, match="in-distribution and shifted rollouts, got 0 of 3"):
+        share_weights([False] * 3, 0.1)
+    args = cli.build_parser().parse_args
+    assert cli.config_from_args(args(["--mix-shares", "0.05,0.2"])).mix_shares == [0.05, 0.2]
+    assert cli.config_from_args(args(["--mix-shares", "none"])).mix_shares == [] and QUICK.mix_shares == [0.1]
+    with pytest.raises(ValueError, match="mix_shares"):
+        MINI.replace(mix_shares=[1.5]).validate()
 
 
 def test_the_leader_of_each_set_is_the_best_matched_auroc_with_its_paired_p_value_against_the_runner_up(mini):
@@ -979,11 +1009,14 @@ def test_baseline_relative_results_carry_every_variant_and_the_main_ones_interva
             assert ("matched_auroc_ci" in entry["metrics"]["pos"]) == (variant == rel["main"])
     assert set(rel["null"]) == set(names) and all(len(rel["null"][n]["matched_auroc_range"]) == 2 for n in names)
     assert set(rel["pvalues"]) == set(names) - {"none"}
-    assert set(rel["pvalues"]["none+all"]) == {"vs_paper_pfd", "vs_paper_rnd", "vs_relative_rnd"}
+    assert set(rel["pvalues"]["none+all"]) == {"vs_paper_pfd", "vs_paper_rnd", "vs_relative_rnd", "vs_paper_rnd_at_0.1"}
+    assert set(rel["pvalues"]["pos"]) == {"vs_paper_pfd", "vs_paper_rnd", "vs_relative_rnd"}  # a share is a mix's
+    assert set(rel["variants"][rel["main"]]["pfd"]["at_share"]["0.1"]) == set(names) - {"none", "pos", "env", "obj"}
     # two calibration rollouts cannot be split into a band's two halves: said, not computed
     assert all("skipped" in e for per in rel["over_time"].values() for e in per.values())
     md = (root / "results.md").read_text()
     assert "### The deployment mix" in md and "### Baseline-relative scores" in md and "*oracle shift*" in md
+    assert "### The deployment mix weighed to 10% shifted rollouts" in md
 
 
 def test_sigma_auto_is_the_deprecated_name_of_sweep():

@@ -125,6 +125,21 @@ def test_matched_auroc_agrees_with_roc_auc_per_success_length():
     assert metrics.matched_auroc(traces, failed, groups, window=5) == pytest.approx(weighted / pairs, abs=0.02)
 
 
+def test_weighted_matched_auroc_is_the_matched_auroc_of_the_rollouts_repeated_weight_times():
+    rng = np.random.default_rng(5)
+    traces = [rng.random(int(n)) for n in rng.integers(2, 12, size=14)]
+    failed, groups = np.arange(14) % 3 == 0, np.arange(14) % 2
+    weights = rng.integers(0, 4, size=14)
+    repeated = [i for i, w in enumerate(weights) for _ in range(w)]
+    expect = metrics.matched_auroc([traces[i] for i in repeated], failed[repeated], groups[repeated], window=3)
+    assert metrics.matched_auroc(traces, failed, groups, window=3, weights=weights) == pytest.approx(expect)
+    assert metrics.matched_auroc(traces, failed, groups, window=3, weights=np.ones(14)) == pytest.approx(
+        metrics.matched_auroc(traces, failed, groups, window=3))
+    for bad in (np.ones(13), -np.ones(14)):
+        with pytest.raises(ValueError, match="weights must be 14 non-negative numbers"):
+            metrics.matched_auroc(traces, failed, groups, weights=bad)
+
+
 def test_matched_auroc_refuses_bad_input():
     with pytest.raises(ValueError, match="2 traces, 1 failure labels and 2 groups"):
         metrics.matched_auroc([[0.1], [0.2]], [1], [0, 0])
