@@ -125,11 +125,51 @@ def sigma_sweep(results: dict, path: Path) -> Path | None:
     return save_figure(fig, path)
 
 
+def mix_shares(results: dict, path: Path, mix: str = "none+all") -> Path | None:
+    """Matched AUROC in ``mix`` against the share of shifted rollouts: the sets' own and each weighed one."""
+    runs = [(key, run) for key, run in results["policies"].items()
+            if mix in ((run.get("deployment_mix") or {}).get("sets") or {})
+            and any(e.get("at_share") for e in run["deployment_mix"]["methods"].values())]
+    if not runs:
+        return None
+    plt = pyplot()
+    fig, axes = plt.subplots(1, len(runs), figsize=(4.6 * len(runs), 3.4), dpi=120, squeeze=False)
+    for ax, (key, run) in zip(axes[0], runs):
+        dm, rel = run["deployment_mix"], run.get("baseline_relative") or {}
+        own = dm["sets"][mix]["shifted_share"]
+
+        def at(at_share: dict) -> dict[float, float]:
+            return {float(share): rows[mix]["matched_auroc"] for share, rows in at_share.items() if mix in rows}
+
+        colors = {m: f"C{i}" for i, m in enumerate(dm["methods"])}
+        lines = [(METHOD_LABELS.get(m, m), e["metrics"][mix]["matched_auroc"], at(e.get("at_share", {})), colors[m], "-")
+                 for m, e in dm["methods"].items()]
+        main = rel.get("variants", {}).get(rel.get("main"), {}).get("pfd")
+        if main and main.get("at_share"):
+            lines.append((f"PFD, {rel['main']}", main["metrics"][mix]["matched_auroc"], at(main["at_share"]),
+                          colors.get("pfd", "C0"), "--"))
+        oracle = dm["controls"]["oracle_shift"][mix]
+        lines.append(("oracle shift (control)", oracle["matched_auroc"],
+                      {float(share): r["matched_auroc"] for share, r in oracle.get("at_share", {}).items()}, "gray", ":"))
+        for label, value, by_share, color, ls in lines:
+            xs = sorted({own: value, **by_share}.items())
+            ax.plot([x for x, _ in xs], [y for _, y in xs], marker="o", ls=ls, color=color, label=label)
+        ax.axhline(0.5, color="black", lw=0.6, alpha=0.5)
+        ax.axvline(own, color="black", lw=0.6, alpha=0.3)
+        ax.set_xlabel(f"shifted share of {mix} (thin line: the sets' own)")
+        ax.set_ylabel("matched AUROC")
+        ax.set_title(key, fontsize=8)
+        ax.legend(fontsize=6)
+        ax.grid(alpha=0.3)
+    return save_figure(fig, path)
+
+
 def make_all(results: dict, root: Path, out_dir: Path, prefix: str = "bench_") -> list[Path]:
     out_dir.mkdir(parents=True, exist_ok=True)
     made = [
         score_curves(results, root, out_dir / f"{prefix}score_curves.png"),
         k_ablation(results, out_dir / f"{prefix}k_ablation.png"),
         sigma_sweep(results, out_dir / f"{prefix}sigma.png"),
+        mix_shares(results, out_dir / f"{prefix}mix_shares.png"),
     ]
     return [p for p in made if p is not None]

@@ -183,7 +183,7 @@ def test_outputs_json_markdown_and_figures(mini):
     text = (root / "results.md").read_text()
     assert "| PFD |" in text and "theirs" in text and "seed parity" in text
     assert "| PFD, K=2 |" in text and "| PFD, K=5 (main) |" in text and "| PFD, sigma=0.5" in text
-    for name in ("bench_score_curves.png", "bench_k_ablation.png", "bench_sigma.png"):
+    for name in ("bench_score_curves.png", "bench_k_ablation.png", "bench_sigma.png", "bench_mix_shares.png"):
         assert (root / name).stat().st_size > 1000, name
     assert len(results["policies"][KEY]["curves"]) == 3  # one failure per shift
 
