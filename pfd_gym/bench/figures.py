@@ -141,7 +141,7 @@ def mix_shares(results: dict, path: Path, mix: str = "none+all") -> Path | None:
         def at(at_share: dict) -> dict[float, float]:
             return {float(share): rows[mix]["matched_auroc"] for share, rows in at_share.items() if mix in rows}
 
-        colors = {m: f"C{i}" for i, m in enumerate(dm["methods"])}
+        colors = {m: f"C{i}" for i, m in enumerate(dict.fromkeys([*METHOD_LABELS, *dm["methods"]]))}  # every panel
         lines = [(METHOD_LABELS.get(m, m), e["metrics"][mix]["matched_auroc"], at(e.get("at_share", {})), colors[m], "-")
                  for m, e in dm["methods"].items()]
         main = rel.get("variants", {}).get(rel.get("main"), {}).get("pfd")
