@@ -77,6 +77,13 @@ def share_key(share: float) -> str:
     return f"{float(share):g}"
 
 
+def _weighted_matched_auroc(data, failed, groups) -> float:
+    """The matched AUROC of (U_t, weight) per rollout: a bootstrap resample keeps each rollout's weight."""
+    from ..metrics import matched_auroc
+
+    return matched_auroc([u for u, _ in data], failed, groups, window=None, weights=[w for _, w in data])
+
+
 def mix_parts(name: str, shifts: list[str]) -> list[str]:
     rest = name.split("+", 1)[1]
     return ["none", *([s for s in shifts if s != "none"] if rest == "all" else [rest])]
@@ -183,36 +190,21 @@ class RelativeScores:
                                     n_boot=self.cfg.n_boot, seed=0)
         return [low, high]
 
-    def at_shares(self, traces: dict[str, list], aggregate: str, window: int | None = None) -> dict[str, dict]:
+    def at_shares(self, traces: dict[str, list], aggregate: str) -> dict[str, dict]:
         """Matched AUROC [95%] of each mix of ``traces`` weighed to every share of ``mix_shares`` (raw traces)."""
         from ..evaluation import windowed
-        from ..metrics import bootstrap_ci, matched_auroc
-
-        def weighted(data, f, g):  # data: (U_t, weight) per rollout, so a resample keeps each rollout's weight
-            return matched_auroc([u for u, _ in data], f, g, window=None, weights=[w for _, w in data])
+        from ..metrics import bootstrap_ci
 
         out: dict[str, dict] = {}
         for share in self.cfg.mix_shares:
             out[share_key(share)] = rows = {}
             for name in [n for n in traces if n in self.mixes]:
                 failed, groups, shifted = self.labels(name)
-                data = list(zip(windowed(traces[name], window or self.cfg.window, aggregate),
-                                share_weights(shifted, share)))
-                est, low, high = bootstrap_ci(weighted, data, failed, groups, n_boot=self.cfg.n_boot, seed=0)
+                data = list(zip(windowed(traces[name], self.cfg.window, aggregate), share_weights(shifted, share)))
+                est, low, high = bootstrap_ci(_weighted_matched_auroc, data, failed, groups, n_boot=self.cfg.n_boot,
+                                              seed=0)
                 rows[name] = {"matched_auroc": est, "matched_auroc_ci": [low, high]}
         return out
-
-    def share_pvalue(self, a: list, b: list, name: str, agg_a: str, agg_b: str, share: float) -> float:
-        """:meth:`pvalue` on mix ``name`` weighed to ``share``."""
-        from ..evaluation import windowed
-        from ..metrics import matched_auroc, paired_bootstrap_pvalue
-
-        failed, groups, shifted = self.labels(name)
-        w, weights = self.cfg.window, share_weights(shifted, share)
-        pack = lambda tr, agg: list(zip(windowed(tr, w, agg), weights))  # noqa: E731
-        return paired_bootstrap_pvalue(
-            lambda d, f, g: matched_auroc([u for u, _ in d], f, g, window=None, weights=[x for _, x in d]),
-            pack(a, agg_a), pack(b, agg_b), failed, groups, n_boot=self.cfg.n_boot, seed=0)
 
     def false_alarm(self, cal: list, none_traces: list, aggregate: str, window: int | None = None) -> dict | None:
         """Held-out false alarms on the ``none`` set's successes (None without any); ``window`` as in :meth:`evaluate`."""
@@ -222,16 +214,21 @@ class RelativeScores:
         return heldout_false_alarm_rate(cal, held, alpha=self.cfg.alpha, window=window or self.cfg.window,
                                         aggregate=aggregate) if held else None
 
-    def pvalue(self, a: list, b: list, name: str, agg_a: str, agg_b: str) -> float:
-        """Paired bootstrap p-value of "A's matched AUROC > B's" on set ``name`` (A, B: raw-form traces)."""
+    def pvalue(self, a: list, b: list, name: str, agg_a: str, agg_b: str, share: float | None = None) -> float:
+        """Paired bootstrap p-value of "A's matched AUROC > B's" on set ``name`` (A, B: raw-form traces).
+
+        ``share``: on the mix ``name`` weighed to that share of shifted rollouts (:func:`share_weights`).
+        """
         from ..evaluation import windowed
         from ..metrics import matched_auroc, paired_bootstrap_pvalue
 
-        failed, groups, _ = self.labels(name)
-        w = self.cfg.window
-        return paired_bootstrap_pvalue(lambda u, f, g: matched_auroc(u, f, g, window=None),
-                                       windowed(a, w, agg_a), windowed(b, w, agg_b), failed, groups,
-                                       n_boot=self.cfg.n_boot, seed=0)
+        failed, groups, shifted = self.labels(name)
+        A, B = windowed(a, self.cfg.window, agg_a), windowed(b, self.cfg.window, agg_b)
+        metric = lambda u, f, g: matched_auroc(u, f, g, window=None)  # noqa: E731
+        if share is not None:
+            weights = share_weights(shifted, share)
+            A, B, metric = list(zip(A, weights)), list(zip(B, weights)), _weighted_matched_auroc
+        return paired_bootstrap_pvalue(metric, A, B, failed, groups, n_boot=self.cfg.n_boot, seed=0)
 
     # ------------------------------------------------------------------ controls
     def null_ranges(self, variant: str | None, names: list[str], draws: int) -> dict[str, dict]:
@@ -244,7 +241,8 @@ class RelativeScores:
         lengths = [u for n in sets for u in self.raw_lengths(n)]
         agg = parse_variant(variant)[1] if variant else self.cfg.aggregate
         values: dict[str, dict[str, list]] = {n: {"matched_auroc": [], "matched_balanced_accuracy": []} for n in names}
-        weights = {(n, share): share_weights(self.labels(n)[2], share) for n in names if n in self.mixes
+        weighed = {(n, share): (failed, groups, share_weights(shifted, share))
+                   for n in names if n in self.mixes for failed, groups, shifted in [self.labels(n)]
                    for share in self.cfg.mix_shares}
         for draw in null_control(lengths, draws, seed=0):
             raw, i = {}, 0
@@ -255,8 +253,7 @@ class RelativeScores:
             for n, row in self.evaluate(traces["calibration"], {n: traces[n] for n in names}, agg, False).items():
                 for key in ("matched_auroc", "matched_balanced_accuracy"):
                     values[n][key].append(row[key])
-            for (n, share), w in weights.items():
-                failed, groups, _ = self.labels(n)
+            for (n, share), (failed, groups, w) in weighed.items():
                 values[n].setdefault(f"matched_auroc_at_{share_key(share)}", []).append(
                     matched_auroc(windowed(traces[n], self.cfg.window, agg), failed, groups, window=None, weights=w))
         out = {}
@@ -422,11 +419,11 @@ def baseline_relative(bench, run, main: dict[str, dict], variants: list[str]) ->
             ours = kept["pfd"][n]
             pv[n] = {"vs_paper_pfd": rel.pvalue(ours, rel.raw(main["pfd"], n), n, main_agg, paper_agg)}
             if "rnd" in main:
-                pv[n]["vs_paper_rnd"] = rel.pvalue(ours, rel.raw(main["rnd"], n), n, main_agg, paper_agg)
+                rnd = rel.raw(main["rnd"], n)
+                pv[n]["vs_paper_rnd"] = rel.pvalue(ours, rnd, n, main_agg, paper_agg)
                 pv[n]["vs_relative_rnd"] = rel.pvalue(ours, kept["rnd"][n], n, main_agg, main_agg)
-                if n in rel.mixes:
-                    for share in bench.config.mix_shares:
-                        pv[n][f"vs_paper_rnd_at_{share_key(share)}"] = rel.share_pvalue(
-                            ours, rel.raw(main["rnd"], n), n, main_agg, paper_agg, share)
+                for share in bench.config.mix_shares if n in rel.mixes else []:
+                    pv[n][f"vs_paper_rnd_at_{share_key(share)}"] = rel.pvalue(ours, rnd, n, main_agg, paper_agg,
+                                                                              share=share)
         out["pvalues"] = pv
     return out
