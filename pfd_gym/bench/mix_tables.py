@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..metrics import format_detection_time
 from .config import METHOD_LABELS, SHIFTED
 from .relative import ORACLE, mix_names
 from .tables import false_alarm_table, fmt, with_ci
@@ -109,6 +110,31 @@ def relative_table(run: dict, methods: list[str]) -> str | None:
         lines.append(f"| {label} | `{main}` | " + " | ".join(_ci(rows[n]) for n in names) + " |")
     lines.append(f"| *null* (control) | `{main}`, mean (95% range) | " + " | ".join(
         _null(rel["null"][n]) for n in names) + " |")
+    return "\n".join(lines)
+
+
+def _alarms(row: dict | None) -> str:
+    if not row:
+        return "-"
+    dt = format_detection_time(row.get("matched_detection_time"), row.get("matched_tpr"), row.get("tnr"))
+    return f"{fmt(row.get('matched_balanced_accuracy'))} / {dt}"
+
+
+def relative_alarms_table(run: dict, methods: list[str]) -> str | None:
+    """Matched Bal.Acc. / matched detection time at the conformal threshold, paper's score beside the main variant."""
+    rel = run.get("baseline_relative")
+    if not rel:
+        return None
+    main = rel["main"]
+    names = [n for n in ordered(rel["sets"]) if n != "none"]  # no failure in distribution: nothing to detect
+    mix = run.get("deployment_mix") or {"methods": {}}
+    lines = _lines(["method", "score"] + _header(names, rel["sets"]))
+    for m in [m for m in methods if m in rel["variants"][main]]:
+        label = METHOD_LABELS.get(m, m)
+        paper = {**run["methods"][m]["metrics"], **mix["methods"].get(m, {}).get("metrics", {})}
+        rows = rel["variants"][main][m]["metrics"]
+        lines.append(f"| {label} | the paper's U_t | " + " | ".join(_alarms(paper.get(n)) for n in names) + " |")
+        lines.append(f"| {label} | `{main}` | " + " | ".join(_alarms(rows.get(n)) for n in names) + " |")
     return "\n".join(lines)
 
 
@@ -275,6 +301,9 @@ def sections(run: dict, methods: list[str], variants: list[str] | None = None) -
                 "AUROC [95% bootstrap interval]; the null row is an i.i.d. score through the same baseline, "
                 "window and metrics.", "", t, ""]
         for title, table in (("Paired p-values", relative_pvalues(run)),
+                             ("Matched Bal.Acc. / detection time at the conformal threshold (detection time: % "
+                              "of the paired success's inferences at the first alarm; in parentheses where TPR or "
+                              "TNR is below 0.4)", relative_alarms_table(run, methods)),
                              ("Held-out false alarms of the baseline-relative scores",
                               relative_false_alarms(run, methods)),
                              ("Thresholds over time: matched Bal.Acc. at a constant threshold and at a functional "

@@ -1017,6 +1017,18 @@ def test_baseline_relative_results_carry_every_variant_and_the_main_ones_interva
     md = (root / "results.md").read_text()
     assert "### The deployment mix" in md and "### Baseline-relative scores" in md and "*oracle shift*" in md
     assert "### The deployment mix weighed to 10% shifted rollouts" in md
+    # each method's matched Bal.Acc. and detection time at the threshold, its paper score beside the main variant's
+    from pfd_gym.bench.mix_tables import relative_alarms_table
+    from pfd_gym.bench.tables import fmt
+    from pfd_gym.metrics import format_detection_time
+
+    table = relative_alarms_table(results["policies"][KEY], config.methods)
+    assert "#### Matched Bal.Acc. / detection time at the conformal threshold" in md and table in md
+    row = rel["variants"][rel["main"]]["pfd"]["metrics"]["none+all"]
+    cell = (f"{fmt(row['matched_balanced_accuracy'])} / "
+            f"{format_detection_time(row['matched_detection_time'], row['matched_tpr'], row['tnr'])}")
+    line = next(t for t in table.splitlines() if t.startswith(f"| PFD | `{rel['main']}` |"))
+    assert line.rstrip(" |").endswith(cell) and "| none (" not in table  # no failure in distribution: no column
 
 
 def test_sigma_auto_is_the_deprecated_name_of_sweep():
