@@ -15,7 +15,8 @@
 # 5. pfd-choose-sigma on it (docs/sigma.md), as for smolvla_mw4;
 # 6. issue 24's measurement: stage 1's sets, methods and sigma with the baseline-relative scores
 #    (every variant of the full configuration) and the deployment mix, in its own output directory
-#    (the reference sets' baselines and the mix's tables; docs/results/baseline_relative.md).
+#    (the reference sets' baselines and the mix's tables; docs/results/baseline_relative.md);
+# 7. the same with every method (Sampling and ACE added), on 50 and then on 100 evaluation seeds per task.
 # Measured on the 2 cores with nothing beside it (docs/results/broad_policy.md): stage 1 took 1 h 26 min.
 # Runs at the lowest priority (nice 19, also its session's autogroup). Log: $OUT/bench_broad.log.
 # Settings (environment variables): OUT, BENCH_OUT, RELATIVE_OUT, WORKERS, STAGES (e.g. "2 3").
@@ -60,4 +61,13 @@ case " $STAGES " in *" 5 "*)
 case " $STAGES " in *" 6 "*)
     run "$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --sigma 0.1 --out "$RELATIVE_OUT" \
         --workers "$WORKERS" --eval-per-task 50 --methods pfd,pca_kmeans,rnd
+;; esac
+case " $STAGES " in *" 7 "*)
+    # issue 24's point 4 on this policy: every method, first on stage 6's 50 seeds (reusing its shards),
+    # then on all 100 evaluation seeds per task (smolvla_mw4's set sizes), the main variant only
+    for n in 50 100; do
+        run "$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --sigma 0.1 --out "$RELATIVE_OUT" \
+            --workers "$WORKERS" --eval-per-task "$n" --methods pfd,sampling,ace,pca_kmeans,rnd \
+            --baseline-variants index:log_ratio:running_mean
+    done
 ;; esac
