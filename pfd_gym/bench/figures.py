@@ -133,7 +133,7 @@ def mix_shares(results: dict, path: Path, mix: str = "none+all") -> Path | None:
     if not runs:
         return None
     plt = pyplot()
-    fig, axes = plt.subplots(1, len(runs), figsize=(4.6 * len(runs), 3.4), dpi=120, squeeze=False)
+    fig, axes = plt.subplots(1, len(runs), figsize=(4.6 * len(runs), 4.4), dpi=120, squeeze=False)
     for ax, (key, run) in zip(axes[0], runs):
         dm, rel = run["deployment_mix"], run.get("baseline_relative") or {}
         own = dm["sets"][mix]["shifted_share"]
@@ -159,8 +159,9 @@ def mix_shares(results: dict, path: Path, mix: str = "none+all") -> Path | None:
         ax.set_xlabel(f"shifted share of {mix} (thin line: the sets' own)")
         ax.set_ylabel("matched AUROC")
         ax.set_title(key, fontsize=8)
-        ax.legend(fontsize=6)
         ax.grid(alpha=0.3)
+        # below the panel: inside it the legend covered the curves it names
+        ax.legend(fontsize=6, loc="upper center", bbox_to_anchor=(0.5, -0.2), ncol=2, frameon=False)
     return save_figure(fig, path)
 
 
