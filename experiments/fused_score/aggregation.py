@@ -15,6 +15,8 @@ it). Exploration: several aggregations on one run.
 import numpy as np
 from fused_score import stored_runs
 
+from pfd_gym.bench.cli import build_parser, config_from_args
+
 VARIANT = "index:log_ratio:running_mean"
 
 
@@ -35,7 +37,8 @@ def ewma(x: np.ndarray, lam: float) -> np.ndarray:
 
 def main(argv: list[str] | None = None) -> dict:
     out = {}
-    for _, run, rel, spec in stored_runs(argv, methods=("pfd", "sampling", "rnd")):
+    asked = config_from_args(build_parser().parse_args(argv)).methods  # Sampling does not apply to ACT
+    for _, run, rel, spec in stored_runs(argv, methods=tuple(m for m in ("pfd", "sampling", "rnd") if m in asked)):
         names = [*rel.shifts, *rel.mixes]
         sets = ["calibration", *names]
         shown = [n for n in names if n != "none"]
