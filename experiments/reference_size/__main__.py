@@ -81,12 +81,16 @@ def main(argv: list[str] | None = None) -> dict:
 
         for m in methods:
             ref = rel.raw(spec[m], "reference")
-            pool = [rel.raw(spec[m], "none")[i] for i in keep]
+            none = rel.raw(spec[m], "none")
+            pool = [none[i] for i in keep]
             sets = {s: (rel.raw(spec[m], s), labels[s][1]) for s in SHIFTS}
-            per_n = {}
+            per_n, first = {}, {}  # first: each N's first draw's traces, for the interval and the p-value
             for n in extras:
-                rows = [auc(relative_sets(kw, ref, ref_tasks, pool, pool_tasks, e, sets))
-                        for e in draws_of_extra(pool_tasks, n, own.draws if n else 1)]
+                rows = []
+                for d, e in enumerate(draws_of_extra(pool_tasks, n, own.draws if n else 1)):
+                    traces = relative_sets(kw, ref, ref_tasks, pool, pool_tasks, e, sets)
+                    first.setdefault(n, traces if d == 0 else None)
+                    rows.append(auc(traces))
                 per_n[n] = {s: [r[s] for r in rows] for s in SHIFTS}
                 cells = [f"{np.mean(v):.3f} ({min(v):.3f}-{max(v):.3f})" for v in per_n[n].values()]
                 avg = np.mean([np.mean(v) for v in per_n[n].values()])
@@ -94,8 +98,8 @@ def main(argv: list[str] | None = None) -> dict:
                 print(f"| {m} | {n} ({total}) | " + " | ".join(cells) + f" | {avg:.3f} |")
             out[run.name, m] = per_n
             # the largest N's first draw against the reference alone: interval and paired p-value
-            big = relative_sets(kw, ref, ref_tasks, pool, pool_tasks, draws_of_extra(pool_tasks, extras[-1], 1)[0], sets)
-            small = relative_sets(kw, ref, ref_tasks, pool, pool_tasks, [], sets)
+            big = first[extras[-1]]
+            small = first[0] if 0 in first else relative_sets(kw, ref, ref_tasks, pool, pool_tasks, [], sets)
             ci = {s: rel.matched_interval(big[s], *labels[s], agg) for s in SHIFTS}
             pv = {s: rel.pvalue(big[s], small[s], s, agg, agg) for s in SHIFTS}
             print(f"| {m}, {extras[-1]} extra, first draw: 95% interval / p(> reference alone) | | " + " | ".join(

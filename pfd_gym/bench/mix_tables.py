@@ -92,6 +92,15 @@ def leaders_table(run: dict) -> str | None:
     return "\n".join(lines)
 
 
+def _paper_and_main(run: dict, methods: list[str]):
+    """(label, the paper score's metrics per set and mix, the main relative variant's) of each method that has both."""
+    rel = run["baseline_relative"]
+    mix = run.get("deployment_mix") or {"methods": {}}
+    for m in [m for m in methods if m in rel["variants"][rel["main"]]]:
+        paper = {**run["methods"][m]["metrics"], **mix["methods"].get(m, {}).get("metrics", {})}
+        yield METHOD_LABELS.get(m, m), paper, rel["variants"][rel["main"]][m]["metrics"]
+
+
 def relative_table(run: dict, methods: list[str]) -> str | None:
     """Each method's paper score beside its main baseline-relative score, per shift and mix, with the null range."""
     rel = run.get("baseline_relative")
@@ -99,14 +108,10 @@ def relative_table(run: dict, methods: list[str]) -> str | None:
         return None
     main = rel["main"]
     names = ordered(rel["sets"])
-    mix = run.get("deployment_mix") or {"methods": {}}
     lines = _lines(["method", "score"] + _header(names, rel["sets"]))
-    for m in [m for m in methods if m in rel["variants"][main]]:
-        label = METHOD_LABELS.get(m, m)
-        paper = {**run["methods"][m]["metrics"], **mix["methods"].get(m, {}).get("metrics", {})}
+    for label, paper, rows in _paper_and_main(run, methods):
         lines.append(f"| {label} | the paper's U_t | " + " | ".join(_ci(paper[n]) if n in paper else "-"
                                                                    for n in names) + " |")
-        rows = rel["variants"][main][m]["metrics"]
         lines.append(f"| {label} | `{main}` | " + " | ".join(_ci(rows[n]) for n in names) + " |")
     lines.append(f"| *null* (control) | `{main}`, mean (95% range) | " + " | ".join(
         _null(rel["null"][n]) for n in names) + " |")
@@ -127,12 +132,8 @@ def relative_alarms_table(run: dict, methods: list[str]) -> str | None:
         return None
     main = rel["main"]
     names = [n for n in ordered(rel["sets"]) if n != "none"]  # no failure in distribution: nothing to detect
-    mix = run.get("deployment_mix") or {"methods": {}}
     lines = _lines(["method", "score"] + _header(names, rel["sets"]))
-    for m in [m for m in methods if m in rel["variants"][main]]:
-        label = METHOD_LABELS.get(m, m)
-        paper = {**run["methods"][m]["metrics"], **mix["methods"].get(m, {}).get("metrics", {})}
-        rows = rel["variants"][main][m]["metrics"]
+    for label, paper, rows in _paper_and_main(run, methods):
         lines.append(f"| {label} | the paper's U_t | " + " | ".join(_alarms(paper.get(n)) for n in names) + " |")
         lines.append(f"| {label} | `{main}` | " + " | ".join(_alarms(rows.get(n)) for n in names) + " |")
     return "\n".join(lines)
