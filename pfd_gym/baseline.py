@@ -27,8 +27,8 @@ of ``log u - c`` over the reference (1.4826 x MAD),
 u and the baseline are floored at ``floor_`` (1e-3 of the reference's median
 positive u) so that a score of exactly 0 (ACE) stays finite.  The result then
 goes through the window, threshold and metrics of every other score
-(`pfd_gym.evaluation`); ``aggregate="running_mean"`` accumulates it over the
-episode.
+(`pfd_gym.evaluation`); ``aggregate="running_mean"`` averages it over the
+episode, ``aggregate="cusum"`` sums it (restarting from zero when the sum falls below).
 """
 
 from __future__ import annotations

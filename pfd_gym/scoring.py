@@ -14,7 +14,7 @@ ArrayLike = np.ndarray | torch.Tensor
 #: what a variance score compares (``reduce``); the first is the paper's (docs/method.md, item 5)
 REDUCTIONS = ("mean", "normalized", "position")
 #: how raw scores become U_t (``aggregate``); the first is the paper's (docs/method.md, item 6)
-AGGREGATES = ("padded_mean", "mean", "max", "running_mean")
+AGGREGATES = ("padded_mean", "mean", "max", "running_mean", "cusum")
 #: the action dimensions ``reduce="position"`` keeps: Meta-World's end-effector deltas (x, y, z), not the gripper
 POSITION_DIMS = (0, 1, 2)
 
@@ -123,7 +123,12 @@ def sliding_window(u: ArrayLike, window: int = 5, aggregate: str = "padded_mean"
       and the first alarm is the first u_t above the threshold, whatever T_w;
     - ``"running_mean"``: ``U_t = (1/t) * sum of u_1..u_t``, the mean of every
       raw score so far, whatever T_w (for baseline-relative scores, whose
-      evidence accumulates over the episode: `pfd_gym.baseline`).
+      evidence accumulates over the episode: `pfd_gym.baseline`);
+    - ``"cusum"``: ``U_t = max(0, U_{t-1} + u_t)``, ``U_0 = 0``, whatever T_w:
+      Page's CUSUM with no drift term, the evidence summed since it last fell
+      to zero.  Meant for a baseline-relative log-ratio (about zero on
+      successes at every point of the task); on a raw u >= 0 it is the
+      running sum and grows with the episode's length.
 
     Example:
         >>> sliding_window(np.array([1.0, 1.0, 1.0, 4.0]), window=2)
@@ -134,12 +139,21 @@ def sliding_window(u: ArrayLike, window: int = 5, aggregate: str = "padded_mean"
         array([3., 3., 1., 4.])
         >>> sliding_window(np.array([3.0, 1.0, 2.0, 6.0]), window=2, aggregate="running_mean")
         array([3., 2., 2., 3.])
+        >>> sliding_window(np.array([1.0, -3.0, 2.0, 0.5]), window=2, aggregate="cusum")
+        array([1. , 0. , 2. , 2.5])
     """
     check_option("aggregate", aggregate, AGGREGATES)
     if window < 1:
         raise ValueError(f"window must be >= 1, got {window}")
     if u.ndim != 1:
         raise ValueError(f"sliding_window expects a 1-D sequence of raw scores, got shape {tuple(u.shape)}")
+    if aggregate == "cusum":
+        # Lindley's recursion in closed form: S_t = C_t - min(0, C_1, ..., C_t), C the cumulative sum
+        if isinstance(u, torch.Tensor):
+            c = torch.cumsum(u, dim=0)
+            return c - torch.cummin(c, dim=0).values.clamp(max=0) if len(c) else c
+        c = np.cumsum(np.asarray(u, dtype=float))
+        return c - np.minimum.accumulate(np.minimum(c, 0.0)) if len(c) else c
     if aggregate == "running_mean":
         window = max(len(u), 1)  # the mean of the u_tau that exist, over the whole episode so far
         aggregate = "mean"
@@ -186,6 +200,10 @@ class RunningWindow:
 
     def push(self, u: float) -> float:
         self.raw.append(float(u))
+        if self.aggregate == "cusum":
+            value = max(0.0, (self.trace[-1] if self.trace else 0.0) + float(u))
+            self.trace.append(value)
+            return value
         last = self.raw if self.aggregate == "running_mean" else self.raw[-self.window :]
         if self.aggregate == "max":
             value = max(last)

@@ -27,7 +27,8 @@ class MonitorConfig:
     seed: int = 0
     # T_w, inferences in the window.
     window: int = 5
-    # How U_t is made from u_t: padded_mean (the paper's window), mean, max, running_mean (the episode so far).
+    # How U_t is made from u_t: padded_mean (the paper's window), mean, max, running_mean (the episode so far),
+    # cusum (max(0, U_{t-1} + u_t), for a baseline-relative log-ratio).
     aggregate: str = "padded_mean"
     # Score relative to the reference set's successes at the same point of the task: index, index_pooled or
     # embedding, optionally :ratio, :log_ratio (default) or :z (pfd_gym.baseline). Needs --monitor.reference.

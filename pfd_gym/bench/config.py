@@ -255,8 +255,9 @@ def eval_seed(config: BenchConfig, task_index: int, episode: int) -> int:
 
 
 #: the baseline-relative variants of the named configurations (`pfd_gym.bench.relative`): the main one
-#: (fixed from the quick run's lead before any paper-scale scoring) first, then every by x form x aggregate
-BASELINE_VARIANTS = ["index:log_ratio:running_mean"] + [
+#: (fixed from the quick run's lead before any paper-scale scoring) first, then its sum over the episode
+#: (CUSUM, docs/results/baseline_relative.md), then every by x form x aggregate of the window and the mean
+BASELINE_VARIANTS = ["index:log_ratio:running_mean", "index:log_ratio:cusum"] + [
     f"{by}:{form}:{agg}" for by in ("index", "index_pooled", "embedding") for form in ("ratio", "log_ratio", "z")
     for agg in ("padded_mean", "running_mean") if f"{by}:{form}:{agg}" != "index:log_ratio:running_mean"]
 

@@ -429,7 +429,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--monitor-seed", type=int, default=0)
     parser.add_argument("--window", type=int, default=5)
     parser.add_argument("--aggregate", default="padded_mean", help="how U_t is made from u_t: padded_mean, mean, max, "
-                        "running_mean")
+                        "running_mean, cusum")
     parser.add_argument("--baseline", default=None, help="score relative to the reference set's successes at the same "
                         "point: index, index_pooled or embedding[:ratio|log_ratio|z] (needs --reference)")
     parser.add_argument("--reference", default=None, help="directory holding a reference set (reference.pt)")

@@ -396,7 +396,7 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--rank", type=int, default=None)
     parser.add_argument("--monitor-seed", type=int, default=None)
     parser.add_argument("--window", type=int, default=None)
-    parser.add_argument("--aggregate", default=None, help="padded_mean (default), mean, max or running_mean")
+    parser.add_argument("--aggregate", default=None, help="padded_mean (default), mean, max, running_mean or cusum")
     parser.add_argument("--baseline", default=None, help="score relative to the reference set's successes at the same "
                         "point: index, index_pooled or embedding[:ratio|log_ratio|z] (needs --reference)")
     parser.add_argument("--reference", default=None, help="directory holding a reference set (reference.pt)")

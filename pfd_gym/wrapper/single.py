@@ -51,7 +51,8 @@ class PFDMonitorWrapper(gym.Wrapper):
         terminate_on_alarm: end the episode (``terminated=True``) on the first alarm.
         window: T_w, the number of inferences U_t averages over.
         aggregate: how U_t is made from the u_t (`pfd_gym.scoring.AGGREGATES`; the paper's
-            zero-padded window mean by default, ``"running_mean"`` for baseline-relative scores).
+            zero-padded window mean by default, ``"running_mean"`` or ``"cusum"`` for baseline-relative
+            scores).
         asynchronous: score off the critical path (`pfd_gym.monitors.AsyncMonitor`):
             ``select_action`` returns as soon as the executed chunk is computed
             and the other variants run in a worker thread while the chunk

@@ -836,7 +836,7 @@ def test_score_options_of_a_config_are_checked_and_reach_the_cli():
     from pfd_gym.bench import cli
 
     for changes, message in [
-        ({"aggregate": "median"}, "aggregate must be one of 'padded_mean', 'mean', 'max', 'running_mean'; got 'median'"),
+        ({"aggregate": "median"}, "aggregate must be one of 'padded_mean', 'mean', 'max', 'running_mean', 'cusum'; got 'median'"),
         ({"aggregate_ablation": ["mean", "sum"]}, "aggregate must be one of .*; got 'sum'"),
         ({"reduce_ablation": ["l2"]}, "reduce must be one of 'mean', 'normalized', 'position'; got 'l2'"),
         ({"monitor_options": {"pfd": {"reduce": "dims"}}}, r"monitor_options\['pfd'\]\['reduce'\] must be one of"),
@@ -848,7 +848,7 @@ def test_score_options_of_a_config_are_checked_and_reach_the_cli():
             MINI.replace(**changes).validate()
     config = cli.config_from_args(cli.build_parser().parse_args(["--baseline-variants", "none", "--no-deployment-mix"]))
     assert config.baseline_variants == [] and config.deployment_mix is False
-    assert QUICK.baseline_variants[0] == "index:log_ratio:running_mean" and len(set(QUICK.baseline_variants)) == 18
+    assert QUICK.baseline_variants[0] == "index:log_ratio:running_mean" and len(set(QUICK.baseline_variants)) == 19
     config = cli.config_from_args(cli.build_parser().parse_args(
         ["--aggregate", "max", "--aggregate-ablation", "padded_mean,max", "--reduce-ablation", "none"]))
     assert (config.aggregate, config.aggregate_ablation, config.reduce_ablation) == ("max", ["padded_mean", "max"], [])

@@ -201,7 +201,8 @@ def test_a_calibration_record_names_its_baseline_and_is_refused_with_another(smo
         CalibrationRecord.from_scores([0.1] * 19, 0.05, settings_for(plain, 5)).check(settings_for(relative, 5))
 
 
-def test_the_wrapper_reports_the_relative_score_under_the_running_mean(smolvla):
+@pytest.mark.parametrize("aggregate", ["running_mean", "cusum"])
+def test_the_wrapper_reports_the_relative_score_accumulated_over_the_episode(smolvla, aggregate):
     from test_wrapper import BlinkEnv, run_episode
 
     from pfd_gym import PFDMonitorWrapper
@@ -223,13 +224,15 @@ def test_the_wrapper_reports_the_relative_score_under_the_running_mean(smolvla):
     plain = BlinkEnv()
     run_episode(plain, policy, pre, seed=5)
     inner = BlinkEnv()
-    env = PFDMonitorWrapper(inner, policy, monitor, threshold=math.inf, aggregate="running_mean")
+    env = PFDMonitorWrapper(inner, policy, monitor, threshold=math.inf, aggregate=aggregate)
     infos, _, truncated = run_episode(env, policy, pre, seed=5)
     env.close()
     assert truncated
     np.testing.assert_array_equal(np.stack(inner.received), np.stack(plain.received))  # the same actions
     last = infos[-1]["pfd_episode"]
     raw = np.asarray(last["raw_score_trace"])
-    np.testing.assert_allclose(last["score_trace"], np.cumsum(raw) / np.arange(1, len(raw) + 1), rtol=1e-9)
+    # ratio scores are > 0, so the running mean is the cumulative sum over the count and CUSUM the sum itself
+    summed = np.cumsum(raw) if aggregate == "cusum" else np.cumsum(raw) / np.arange(1, len(raw) + 1)
+    np.testing.assert_allclose(last["score_trace"], summed, rtol=1e-9)
     assert len(raw) >= 2 and (raw > 0).all() and not np.allclose(raw, 1.0)
     assert_same_weights(policy, before)

@@ -126,12 +126,16 @@ def test_aggregations_against_hand_computed_values():
     # the running mean ignores T_w: sums of everything so far are 4, 5, 6, 12, 12
     np.testing.assert_allclose(sliding_window(u, 3, "running_mean"), [4, 5 / 2, 2, 3, 12 / 5])
     np.testing.assert_allclose(sliding_window(u, 3), sliding_window(u, 3, "padded_mean"))
+    # CUSUM ignores T_w too: on u >= 0 the running sum; below zero it restarts from 0
+    np.testing.assert_allclose(sliding_window(u, 3, "cusum"), [4, 5, 6, 12, 12])
+    x = np.array([0.5, -2.0, 1.0, -0.25, 3.0, -5.0])
+    np.testing.assert_allclose(sliding_window(x, 3, "cusum"), [0.5, 0, 1, 0.75, 3.75, 0])
 
 
 @pytest.mark.parametrize("aggregate", AGGREGATES)
 @pytest.mark.parametrize("window", [1, 2, 5, 9])
 def test_every_aggregation_online_equals_offline_and_torch(aggregate, window):
-    u = np.random.default_rng(window).random(13)
+    u = np.random.default_rng(window).random(13) - 0.4  # some below zero, where CUSUM restarts
     offline = sliding_window(u, window, aggregate)
     w = RunningWindow(window, aggregate)
     online = [w.push(x) for x in u]
@@ -140,7 +144,7 @@ def test_every_aggregation_online_equals_offline_and_torch(aggregate, window):
     assert w.max == pytest.approx(float(np.max(offline)))
     assert len(sliding_window(np.zeros(0), window, aggregate)) == 0
     assert len(sliding_window(torch.zeros(0), window, aggregate)) == 0
-    if window == 1 and aggregate != "running_mean":  # one step: every windowed aggregation is the raw score
+    if window == 1 and aggregate not in ("running_mean", "cusum"):  # one step: every windowed aggregation is the raw score
         np.testing.assert_allclose(offline, u)
 
 
@@ -151,7 +155,7 @@ def test_max_pooling_peaks_at_the_largest_raw_score_whatever_the_window():
 
 
 def test_bad_aggregate_values_are_refused_with_the_valid_ones():
-    message = r"aggregate must be one of 'padded_mean', 'mean', 'max', 'running_mean'; got 'median'"
+    message = r"aggregate must be one of 'padded_mean', 'mean', 'max', 'running_mean', 'cusum'; got 'median'"
     with pytest.raises(ValueError, match=message):
         sliding_window(np.ones(3), 2, "median")
     with pytest.raises(ValueError, match=message):
