@@ -64,10 +64,13 @@ case " $STAGES " in *" 6 "*)
 ;; esac
 case " $STAGES " in *" 7 "*)
     # issue 24's point 4 on this policy: every method, first on stage 6's 50 seeds (reusing its shards),
-    # then on all 100 evaluation seeds per task (smolvla_mw4's set sizes), the main variant only
+    # then on all 100 evaluation seeds per task (smolvla_mw4's set sizes), the main variant only (at 100
+    # seeds also its sum over the episode, CUSUM, as measured on 2026-12-25)
     for n in 50 100; do
+        variants=index:log_ratio:running_mean
+        [ "$n" = 100 ] && variants="$variants,index:log_ratio:cusum"
         run "$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --sigma 0.1 --out "$RELATIVE_OUT" \
             --workers "$WORKERS" --eval-per-task "$n" --methods pfd,sampling,ace,pca_kmeans,rnd \
-            --baseline-variants index:log_ratio:running_mean
+            --baseline-variants "$variants"
     done
 ;; esac
