@@ -16,10 +16,11 @@
 # 6. issue 24's measurement: stage 1's sets, methods and sigma with the baseline-relative scores
 #    (every variant of the full configuration) and the deployment mix, in its own output directory
 #    (the reference sets' baselines and the mix's tables; docs/results/baseline_relative.md);
-# 7. the same with every method (Sampling and ACE added), on 50 and then on 100 evaluation seeds per task.
+# 7. the same with every method (Sampling and ACE added), on 50 and then on 100 evaluation seeds per task;
+# 8. stage 7's first step under --fixed-length (every episode runs to the time limit), with the CUSUM variant.
 # Measured on the 2 cores with nothing beside it (docs/results/broad_policy.md): stage 1 took 1 h 26 min.
 # Runs at the lowest priority (nice 19, also its session's autogroup). Log: $OUT/bench_broad.log.
-# Settings (environment variables): OUT, BENCH_OUT, RELATIVE_OUT, WORKERS, STAGES (e.g. "2 3").
+# Settings (environment variables): OUT, BENCH_OUT, RELATIVE_OUT, FIXED_OUT, WORKERS, STAGES (e.g. "2 3").
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
@@ -27,6 +28,7 @@ BIN=${BIN:-.venv/bin}
 OUT=${OUT:-$HOME/.cache/pfd_gym/broad}
 BENCH_OUT=${BENCH_OUT:-$HOME/.cache/pfd_gym/bench/smolvla_mw10_on_mw4}
 RELATIVE_OUT=${RELATIVE_OUT:-$HOME/.cache/pfd_gym/bench/smolvla_mw10_relative}
+FIXED_OUT=${FIXED_OUT:-$HOME/.cache/pfd_gym/bench/smolvla_mw10_fixed}
 WORKERS=${WORKERS:-2}
 STAGES=${STAGES:-"1 2 3 4 5"}
 source experiments/background.sh
@@ -73,4 +75,9 @@ case " $STAGES " in *" 7 "*)
             --workers "$WORKERS" --eval-per-task "$n" --methods pfd,sampling,ace,pca_kmeans,rnd \
             --baseline-variants "$variants"
     done
+;; esac
+case " $STAGES " in *" 8 "*)
+    run "$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --sigma 0.1 --fixed-length \
+        --out "$FIXED_OUT" --workers "$WORKERS" --eval-per-task 50 \
+        --methods pfd,sampling,ace,pca_kmeans,rnd --baseline-variants index:log_ratio:running_mean,index:log_ratio:cusum
 ;; esac
