@@ -16,16 +16,9 @@ import numpy as np
 from fused_score import stored_runs
 
 from pfd_gym.bench.cli import build_parser, config_from_args
+from pfd_gym.scoring import sliding_window
 
 VARIANT = "index:log_ratio:running_mean"
-
-
-def cusum(x: np.ndarray, k: float) -> np.ndarray:
-    s, out = 0.0, np.empty(len(x))
-    for t, v in enumerate(x):
-        s = max(0.0, s + v - k)
-        out[t] = s
-    return out
 
 
 def ewma(x: np.ndarray, lam: float) -> np.ndarray:
@@ -49,7 +42,9 @@ def main(argv: list[str] | None = None) -> dict:
             sd = float(np.concatenate(x["calibration"]).std())
             rows = {"running mean (the main variant)": (x, "running_mean", None)}
             for k in (0.0, 0.5, 1.0):
-                rows[f"CUSUM, k = {k} sd"] = ({n: [cusum(t, k * sd) for t in x[n]] for n in sets}, "max", 1)
+                # CUSUM with drift k is the library's (k = 0) CUSUM of x_t - k
+                rows[f"CUSUM, k = {k} sd"] = ({n: [sliding_window(t - k * sd, 1, "cusum") for t in x[n]] for n in sets},
+                                              "max", 1)
             for lam in (0.1, 0.3):
                 rows[f"EWMA, lambda = {lam}"] = ({n: [ewma(t, lam) for t in x[n]] for n in sets}, "max", 1)
             rows["x_t itself"] = (x, "max", 1)

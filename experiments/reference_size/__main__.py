@@ -89,7 +89,8 @@ def main(argv: list[str] | None = None) -> dict:
                 rows = []
                 for d, e in enumerate(draws_of_extra(pool_tasks, n, own.draws if n else 1)):
                     traces = relative_sets(kw, ref, ref_tasks, pool, pool_tasks, e, sets)
-                    first.setdefault(n, traces if d == 0 else None)
+                    if d == 0:
+                        first[n] = traces
                     rows.append(auc(traces))
                 per_n[n] = {s: [r[s] for r in rows] for s in SHIFTS}
                 cells = [f"{np.mean(v):.3f} ({min(v):.3f}-{max(v):.3f})" for v in per_n[n].values()]
