@@ -17,7 +17,8 @@
 #    (every variant of the full configuration) and the deployment mix, in its own output directory
 #    (the reference sets' baselines and the mix's tables; docs/results/baseline_relative.md);
 # 7. the same with every method (Sampling and ACE added), on 50 and then on 100 evaluation seeds per task;
-# 8. stage 7's first step under --fixed-length (every episode runs to the time limit), with the CUSUM variant.
+# 8. stage 7's first step under --fixed-length (every episode runs to the time limit), with the CUSUM variant
+#    (PFD and the embedding baselines first, then Sampling and ACE added).
 # Measured on the 2 cores with nothing beside it (docs/results/broad_policy.md): stage 1 took 1 h 26 min.
 # Runs at the lowest priority (nice 19, also its session's autogroup). Log: $OUT/bench_broad.log.
 # Settings (environment variables): OUT, BENCH_OUT, RELATIVE_OUT, FIXED_OUT, WORKERS, STAGES (e.g. "2 3").
@@ -77,7 +78,11 @@ case " $STAGES " in *" 7 "*)
     done
 ;; esac
 case " $STAGES " in *" 8 "*)
-    run "$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --sigma 0.1 --fixed-length \
-        --out "$FIXED_OUT" --workers "$WORKERS" --eval-per-task 50 \
-        --methods pfd,sampling,ace,pca_kmeans,rnd --baseline-variants index:log_ratio:running_mean,index:log_ratio:cusum
+    # in two steps on one output directory, as smolvla_mw4's fixed-length run: PFD and the embedding
+    # baselines first (one policy pass each beside PFD's), then Sampling and ACE added (reusing every shard)
+    for methods in pfd,pca_kmeans,rnd pfd,sampling,ace,pca_kmeans,rnd; do
+        run "$BIN/pfd-bench" --full --policies smolvla_mw10 --suites mw4 --sigma 0.1 --fixed-length \
+            --out "$FIXED_OUT" --workers "$WORKERS" --eval-per-task 50 \
+            --methods "$methods" --baseline-variants index:log_ratio:running_mean,index:log_ratio:cusum
+    done
 ;; esac
