@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
-# The deep-ensemble reference: more smolvla_mw4 policies trained exactly as the shipped one
-# (same mw4 demonstrations, 9,000 steps at batch 32, lr 3e-4, its training.json's command)
-# but with other seeds. One command that records the mw4 demonstrations if they are
+# The deep-ensemble reference: more policies trained exactly as a shipped one, with other seeds:
+# POLICY=smolvla (default) as smolvla_mw4 (mw4 demonstrations, 9,000 steps at batch 32, lr 3e-4),
+# POLICY=act as act_mw4 (the same demonstrations, 5,000 steps at batch 32, lr 1e-4, float16
+# export); each its training.json's command. One command that records the mw4 demonstrations if they are
 # missing, then trains (or resumes from its last checkpoint) each member in turn and exports
 # it once its target step is reached. Safe to run again and again, e.g. once per working
 # session in the background:
@@ -12,17 +13,24 @@
 # Logs: $HOME_DIR/train.log and $HOME_DIR/record.log. Exports: $HOME_DIR/export/seed_<S>.
 # A seed already shipped (pfd_gym/assets/ensemble/smolvla_mw4/seed_<S>/training.json) is skipped.
 # Settings (environment variables): SEEDS (default "1001 1002 1003 1004"), DATA, HOME_DIR,
-# SHIPPED, STEPS, SAVE_FREQ, PY.
+# SHIPPED, STEPS, SAVE_FREQ, PY, POLICY. The ACT members (about 23 MB each) are kept outside the
+# package data, in assets/ensemble/act_mw4 at the repository's root.
 set -euo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/../.."
 
 PY=${PY:-.venv/bin/python}
 DATA=${DATA:-$HOME/.cache/pfd_gym/datasets/mw4}
-HOME_DIR=${HOME_DIR:-$HOME/.cache/pfd_gym/train/ensemble_mw4}
+POLICY=${POLICY:-smolvla}
 SEEDS=${SEEDS:-1001 1002 1003 1004}
-SHIPPED=${SHIPPED:-pfd_gym/assets/ensemble/smolvla_mw4}
-STEPS=${STEPS:-9000}
-SAVE_FREQ=${SAVE_FREQ:-500}   # a checkpoint every few minutes
+case "$POLICY" in
+    smolvla) HOME_DIR=${HOME_DIR:-$HOME/.cache/pfd_gym/train/ensemble_mw4}
+             SHIPPED=${SHIPPED:-pfd_gym/assets/ensemble/smolvla_mw4}
+             STEPS=${STEPS:-9000}; LR=3e-4; SAVE_FREQ=${SAVE_FREQ:-500}; EXTRA=() ;;
+    act)     HOME_DIR=${HOME_DIR:-$HOME/.cache/pfd_gym/train/ensemble_act_mw4}
+             SHIPPED=${SHIPPED:-assets/ensemble/act_mw4}
+             STEPS=${STEPS:-5000}; LR=1e-4; SAVE_FREQ=${SAVE_FREQ:-250}; EXTRA=(--weights-dtype float16) ;;
+    *) echo "POLICY must be smolvla or act, not $POLICY" >&2; exit 2 ;;
+esac
 
 source experiments/background.sh
 background_start "$HOME_DIR/lock" "$HOME_DIR/train.log"
@@ -58,17 +66,17 @@ for seed in "${todo[@]}"; do
             "$run/checkpoints/last/training_state/training_step.json")
     fi
     if [ "$step" -ge "$STEPS" ]; then
-        args=(smolvla --output-dir "$run" --export-only)
+        args=("$POLICY" --output-dir "$run" --export-only)
     elif [ "$step" -gt 0 ]; then
-        args=(smolvla --output-dir "$run" --resume --steps "$STEPS" --save-freq "$SAVE_FREQ")
+        args=("$POLICY" --output-dir "$run" --resume --steps "$STEPS" --save-freq "$SAVE_FREQ")
     else
         [ -d "$run" ] && rm -rf -- "$run"
         mkdir -p "$(dirname "$run")"
-        args=(smolvla --dataset "$DATA" --output-dir "$run" --steps "$STEPS" --lr 3e-4 --batch-size 32
+        args=("$POLICY" --dataset "$DATA" --output-dir "$run" --steps "$STEPS" --lr "$LR" --batch-size 32
               --num-workers 1 --save-freq "$SAVE_FREQ" --log-freq 200 --seed "$seed")
     fi
     [ "$step" -ge "$STEPS" ] || args+=(--threads 2)
-    args+=(--export "$export_dir")
+    args+=(--export "$export_dir" "${EXTRA[@]}")
     log "seed $seed from step $step: pfd-train ${args[*]}"
     rc=0
     nice -n 19 "$PY" -m pfd_gym.policies.train "${args[@]}" >> "$HOME_DIR/train.log" 2>&1 || rc=$?

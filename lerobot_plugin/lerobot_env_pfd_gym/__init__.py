@@ -77,9 +77,10 @@ def install_rollout(argv: list[str] | None = None):
 
 
 if _running_lerobot_rollout():
-    from .checkpoints import fix_checkpoint_args
+    from .checkpoints import fix_checkpoint_args, fix_robot_camera_args
 
     fix_checkpoint_args(sys.argv, prog="lerobot-rollout")
+    fix_robot_camera_args(sys.argv)  # the shipped robot and policies agree on the camera without --rename_map
     install_rollout()
 
 if _running_lerobot_eval():

@@ -8,6 +8,14 @@ policy config and the tokenizer step at the installed package's copy of that
 backbone (`pfd_gym.policies.tiny_vlm.resolve_vlm_dir`); ``--policy.path=<name>``
 also accepts a shipped checkpoint's name (e.g. ``smolvla_mw4``).  Any other
 policy path is left alone.
+
+`fix_robot_camera_args`: pfd-gym's checkpoints read their camera as
+``observation.image`` (what lerobot's own Meta-World env calls it), and a
+lerobot ``Robot``'s cameras arrive as ``observation.images.<name>``. Under
+``lerobot-rollout --robot.type=metaworld`` with no ``--rename_map``, a policy
+whose one camera input is ``observation.image`` gets the map from the robot's
+camera to it; a ``--rename_map`` the user gives, another robot, or a policy with
+other camera names are left to lerobot.
 """
 
 from __future__ import annotations
@@ -73,3 +81,31 @@ def _point_tokenizer_at(vlm_dir: str, module_names: tuple[str, ...]) -> None:
             return _original(*args, preprocessor_overrides=overrides, **kwargs)
 
         mod.make_pre_post_processors = make_pre_post_processors
+
+
+#: lerobot's name of the one camera of its Meta-World env, which pfd-gym's checkpoints read
+POLICY_CAMERA = "observation.image"
+
+
+def _arg_value(argv: list[str], name: str) -> str | None:
+    for arg in argv:
+        if arg.startswith(f"--{name}="):
+            return arg.split("=", 1)[1]
+    return None
+
+
+def fix_robot_camera_args(argv: list[str]) -> bool:
+    """Add the camera's ``--rename_map`` for ``--robot.type=metaworld`` and a policy reading ``observation.image``."""
+    if _arg_value(argv, "robot.type") != "metaworld" or any(a.startswith("--rename_map") for a in argv):
+        return False
+    policy = _arg_value(argv, "policy.path")
+    config = Path(policy) / "config.json" if policy else None
+    if config is None or not config.is_file():
+        return False
+    features = json.loads(config.read_text()).get("input_features") or {}
+    visual = [k for k, ft in features.items() if ft.get("type") == "VISUAL"]
+    if visual != [POLICY_CAMERA]:
+        return False
+    camera = _arg_value(argv, "robot.camera_name") or "image"
+    argv.append("--rename_map=" + json.dumps({f"observation.images.{camera}": POLICY_CAMERA}))
+    return True

@@ -1,7 +1,6 @@
 """A simulated lerobot ``Robot``: one pfd-gym Meta-World shift env, for ``lerobot-rollout`` without hardware.
 
-    lerobot-rollout --robot.type=metaworld --robot.task=drawer-open-v3 --robot.shift=pos \\
-        --rename_map='{"observation.images.image": "observation.image"}' ...
+    lerobot-rollout --robot.type=metaworld --robot.task=drawer-open-v3 --robot.shift=pos ...
 
 Features (what lerobot-rollout keeps: cameras, and scalar keys ending in ``.pos``/``.vel``):
 
@@ -9,7 +8,8 @@ Features (what lerobot-rollout keeps: cameras, and scalar keys ending in ``.pos`
   ``agent_pos``; lerobot stacks them into ``observation.state``, 4 numbers) and one camera
   ``<camera_name>`` of shape (image_size, image_size, 3) uint8 (the env's ``pixels``; lerobot
   records it as ``observation.images.<camera_name>``). pfd-gym's checkpoints read
-  ``observation.image``: map it with ``--rename_map``.
+  ``observation.image``: the plugin adds that ``--rename_map`` when none is given
+  (`checkpoints.fix_robot_camera_args`).
 - action: ``x.vel``, ``y.vel``, ``z.vel``, ``gripper.vel``: Meta-World's 4 numbers in [-1, 1]
   (hand motion and gripper effort); they are velocity-like commands, not poses, hence ``.vel``.
 

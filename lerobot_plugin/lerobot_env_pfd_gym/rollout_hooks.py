@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from pfd_gym.data import columns as C
+from pfd_gym.data.durable import write_json_atomic
 from pfd_gym.scoring import RunningWindow
 
 from .eval_recording import DatasetFactory
@@ -154,6 +155,9 @@ class RolloutMonitor:
         self.strategy, self.strategy_type = strategy, strategy_type
         self.dataset = dataset = ctx.data.dataset
         self.dataset_root = Path(dataset.root)
+        from pfd_gym.data.durable import DurableEpisodes
+
+        self.durable = DurableEpisodes(dataset)  # each saved episode survives a crash (pfd_gym.data.durable)
         self._first_episode = int(dataset.num_episodes)  # > 0 under lerobot-rollout --resume=true
         self._earlier_runs, self._earlier_episodes = self._read_earlier_record()
         missing = [k for k in self.extra_features() if k not in dataset.features]
@@ -177,7 +181,8 @@ class RolloutMonitor:
                 C.set_end_reason(buffer, self._end_reason())
             _original(*args, **kwargs)
             if size:
-                self._episode_saved(size)
+                self._episode_saved(size)  # the record first: recovery cuts it back to the durable episodes
+                self.durable.after_save()
 
         def clear_episode_buffer(*args, _original=original_clear, **kwargs):
             _original(*args, **kwargs)
@@ -360,7 +365,7 @@ class RolloutMonitor:
         }
         record = {**run, "runs": self._earlier_runs + [run | {"first_episode": self._first_episode}],
                   "episodes": self._earlier_episodes + self.episodes}
-        (self.dataset_root / RECORD_NAME).write_text(json.dumps(to_jsonable(record), indent=1))
+        write_json_atomic(self.dataset_root / RECORD_NAME, to_jsonable(record))
 
     def _read_earlier_record(self) -> tuple[list[dict], list[dict]]:
         """(runs, episodes) of the record a resumed dataset already has, read once before this run rewrites it."""
@@ -370,6 +375,23 @@ class RolloutMonitor:
         old = json.loads(path.read_text())
         runs = old.get("runs") or [{k: v for k, v in old.items() if k != "episodes"} | {"first_episode": 0}]
         return runs, [e for e in old.get("episodes", []) if e["episode_index"] < self._first_episode]
+
+
+def recover_for_resume(cfg) -> None:
+    """--resume=true after a crash: the dataset of the finished episodes first (`pfd_gym.data.durable`)."""
+    from pfd_gym.data.durable import CHECKPOINT, RecoveryError, recover_dataset
+
+    root = Path(cfg.dataset.root).expanduser() if cfg.dataset.root else None
+    if root is None or not (root / CHECKPOINT).is_file():
+        return  # not recorded by the plugin (or nowhere to look): lerobot's resume as it is
+    try:
+        recovery = recover_dataset(root)
+    except RecoveryError as e:
+        _refuse(f"--resume=true cannot continue {root}: {e}")
+    if recovery.episodes == 0:
+        _refuse(f"--resume=true: {root} holds no finished episode to continue; remove it and record without --resume")
+    if not recovery.already_complete:
+        logger.warning("pfd-gym: %s", recovery.summary())
 
 
 def _rollout_modules():
@@ -393,6 +415,8 @@ def install_rollout_hooks(mcfg: MonitorConfig) -> RolloutMonitor:
 
         def build_rollout_context(cfg, *args, _original=original_build, **kwargs):
             check_rollout_config(cfg)
+            if cfg.resume:
+                recover_for_resume(cfg)
             task = getattr(getattr(cfg, "robot", None), "task", None)  # --robot.type=metaworld names its task
             monitor.session.evaluated_tasks = [task] if isinstance(task, str) else []
             real = context_module.LeRobotDataset

@@ -42,6 +42,7 @@ from pfd_gym.policies.loading import load_policy
 from pfd_gym.seeds import COLLECT_SEED_BASE, SEEDS_PER_TASK
 
 from . import columns as C
+from .durable import DurableEpisodes, recover_dataset, write_json_atomic
 from .record import ACTION_KEY, FPS, IMAGE_KEY, STATE_KEY, dataset_features
 from .video import video_backend
 
@@ -284,6 +285,7 @@ def collect(
     first_seed: int = COLLECT_SEED_BASE,
     repo_id: str | None = None,
     overwrite: bool = False,
+    resume: bool = False,
     progress: bool = True,
 ) -> CollectResult:
     """Run the monitored `policy` for `episodes_per_task` episodes per task; write a LeRobotDataset at `root`.
@@ -296,6 +298,12 @@ def collect(
     callable ``task -> (info -> action)`` supplies another one. Every episode
     is kept, whatever its end. Returns the finalised dataset and the live
     traces (also in ``meta/pfd_gym_collect.json``).
+
+    Every episode is durable once saved (`pfd_gym.data.durable`): a crash loses
+    at most the episode in progress. ``resume=True`` (``--resume``) recovers a
+    crashed or stopped collection at `root` made with the same arguments and
+    collects only the episodes it lacks; seeds being a function of the episode,
+    the result is the dataset an uninterrupted run writes.
     """
     import gymnasium as gym
     from lerobot.datasets import LeRobotDataset
@@ -324,26 +332,75 @@ def collect(
     threshold = math.inf if threshold is None else resolve_threshold(threshold, mon, options.window, options.aggregate)
 
     root = Path(root).expanduser()
-    if root.exists():
-        if not overwrite:
-            raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it")
-        shutil.rmtree(root)
-    features = {**dataset_features(image_size, use_videos), **C.monitor_features(options.name), **C.episode_features()}
-    dataset = LeRobotDataset.create(
-        repo_id=repo_id or f"pfd_gym/{root.name}",
-        fps=FPS,
-        features=features,
-        root=root,
-        robot_type="sawyer",
-        use_videos=use_videos,
-        video_backend=video_backend(),
-        **(video_encoder(video_quality) if use_videos else {}),
-    )
+    if resume and overwrite:
+        raise ValueError("resume and overwrite exclude each other: resume continues the collection at root, "
+                         "overwrite replaces it")
+    settings = {
+        "policy": loaded.name,
+        "policy_type": loaded.type,
+        "n_action_steps": int(loaded.policy.config.n_action_steps),
+        "monitor": options.to_dict(),
+        "monitor_settings": settings_for(mon, options.window, options.aggregate),
+        "threshold": None if math.isinf(threshold) else float(threshold),
+        "terminate_on_alarm": bool(terminate_on_alarm),
+        "handover": bool(handover),
+        "tasks": list(tasks),
+        "episodes_per_task": int(episodes_per_task),
+        "shift": shift,
+        "strength": strength,
+        "image_size": image_size,
+        "camera": camera,
+        "max_episode_steps": max_episode_steps,
+        "use_videos": use_videos,
+        "video_quality": video_quality if use_videos else None,
+        "first_seed": int(first_seed),
+        "fps": FPS,
+    }
+    repo_id = repo_id or f"pfd_gym/{root.name}"
     episodes: list[CollectedEpisode] = []
+    seconds_before = 0.0
+    dataset = None
+    if resume and root.exists():
+        episodes, seconds_before = _resumed_episodes(root, settings)
+        if episodes:
+            dataset = LeRobotDataset.resume(repo_id, root=root, video_backend=video_backend(),
+                                            **(video_encoder(video_quality) if use_videos else {}))
+        else:
+            shutil.rmtree(root)  # no finished episode: start afresh
+    elif root.exists():
+        if not overwrite:
+            raise FileExistsError(f"{root} exists; pass overwrite=True (--overwrite) to replace it, or resume=True "
+                                  f"(--resume) to continue it")
+        shutil.rmtree(root)
+    if dataset is None:
+        features = {**dataset_features(image_size, use_videos), **C.monitor_features(options.name),
+                    **C.episode_features()}
+        dataset = LeRobotDataset.create(
+            repo_id=repo_id,
+            fps=FPS,
+            features=features,
+            root=root,
+            robot_type="sawyer",
+            use_videos=use_videos,
+            video_backend=video_backend(),
+            **(video_encoder(video_quality) if use_videos else {}),
+        )
+    durable = DurableEpisodes(dataset)
     start = time.perf_counter()
-    bar = tqdm(total=episodes_per_task * len(tasks), desc="collect", unit="ep", disable=not progress)
+
+    def write_info(complete: bool) -> dict:
+        info = {**settings, "complete": complete, "seconds": round(seconds_before + time.perf_counter() - start, 1),
+                "frames": dataset.meta.total_frames, "episodes": [dict(e.__dict__) for e in episodes]}
+        write_json_atomic(root / COLLECT_INFO, info)
+        return info
+
+    write_info(complete=False)
+    done = len(episodes)
+    bar = tqdm(total=episodes_per_task * len(tasks), initial=done, desc="collect", unit="ep", disable=not progress)
     try:
         for j, task in enumerate(tasks):
+            if done >= (j + 1) * episodes_per_task:
+                continue  # collected before the interruption
             env = gym.make(
                 "pfd_gym/MetaWorld-v0",
                 task=task,
@@ -361,11 +418,14 @@ def collect(
             if handover:
                 takeover = (expert_handover if handover is True else handover)(task)
             try:
-                for e in range(episodes_per_task):
+                for e in range(max(0, done - j * episodes_per_task), episodes_per_task):
                     frames, ep = run_episode(wrapper, loaded, collect_seed(j, e, first_seed), handover=takeover)
                     ep.episode_index = len(episodes)
                     _add_episode(dataset, frames, ep)
                     episodes.append(ep)
+                    # the record first: a crash between the two leaves it one episode ahead, and recovery cuts it back
+                    write_info(complete=False)
+                    durable.after_save()  # from here a crash cannot lose this episode
                     bar.update(1)
                     bar.set_postfix(task=task, end=ep.end_reason)
             finally:
@@ -373,31 +433,27 @@ def collect(
     finally:
         bar.close()
         dataset.finalize()
-    info = {
-        "policy": loaded.name,
-        "policy_type": loaded.type,
-        "n_action_steps": int(loaded.policy.config.n_action_steps),
-        "monitor": options.to_dict(),
-        "monitor_settings": settings_for(mon, options.window, options.aggregate),
-        "threshold": None if math.isinf(threshold) else float(threshold),
-        "terminate_on_alarm": bool(terminate_on_alarm),
-        "handover": bool(handover),
-        "tasks": list(tasks),
-        "shift": shift,
-        "strength": strength,
-        "image_size": image_size,
-        "camera": camera,
-        "max_episode_steps": max_episode_steps,
-        "use_videos": use_videos,
-        "video_quality": video_quality if use_videos else None,
-        "first_seed": int(first_seed),
-        "fps": FPS,
-        "seconds": round(time.perf_counter() - start, 1),
-        "frames": dataset.meta.total_frames,
-        "episodes": [dict(e.__dict__) for e in episodes],
-    }
-    (root / COLLECT_INFO).write_text(json.dumps(info, indent=1))
+    info = write_info(complete=True)
     return CollectResult(dataset, episodes, info)
+
+
+def _resumed_episodes(root: Path, settings: dict) -> tuple[list[CollectedEpisode], float]:
+    """The finished episodes of the collection at `root` (recovered if it crashed), refused if made otherwise."""
+    path = root / COLLECT_INFO
+    if not path.is_file():
+        raise FileExistsError(f"{root} exists but is no pfd-collect collection ({COLLECT_INFO} is missing); "
+                              f"give a new --root, or --overwrite to replace it")
+    old = json.loads(path.read_text())  # written atomically: whole, and at most one episode ahead of the dataset
+    differ = [k for k, v in settings.items() if json.dumps(old.get(k), sort_keys=True) != json.dumps(v, sort_keys=True)]
+    if differ:
+        raise ValueError(f"--resume continues the collection at {root} with the arguments it was started with; these "
+                         f"differ: {', '.join(differ)} (was {', '.join(repr(old.get(k)) for k in differ)})")
+    n = recover_dataset(root).episodes
+    old = json.loads(path.read_text())
+    if len(old["episodes"]) != n:
+        raise ValueError(f"{root}: {COLLECT_INFO} lists {len(old['episodes'])} episodes, the dataset holds {n}; "
+                         f"it was changed after the crash: collect afresh with --overwrite")
+    return [CollectedEpisode(**e) for e in old["episodes"]], float(old.get("seconds") or 0.0)
 
 
 def end_reason_counts(episodes) -> dict[str, int]:
@@ -439,7 +495,10 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--videos", action="store_true", help="store images as MP4 (see --video-quality)")
     parser.add_argument("--video-quality", default="near-lossless", choices=("near-lossless", "default"))
     parser.add_argument("--first-seed", type=int, default=COLLECT_SEED_BASE)
-    parser.add_argument("--overwrite", action="store_true")
+    what = parser.add_mutually_exclusive_group()
+    what.add_argument("--overwrite", action="store_true", help="replace the dataset at --root")
+    what.add_argument("--resume", action="store_true", help="continue the collection at --root (after a crash or a "
+                      "stop: its finished episodes are kept, the missing ones collected)")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message="Constant")  # Meta-World's expert gains
 
@@ -466,6 +525,7 @@ def main(argv: list[str] | None = None) -> None:
         first_seed=args.first_seed,
         repo_id=args.repo_id,
         overwrite=args.overwrite,
+        resume=args.resume,
     )
     eps = result.episodes
     print(

@@ -213,8 +213,9 @@ def _summarise(record: dict) -> dict:
     tail = [loss for _, loss in curve[-5:]]
     record.update(
         steps=steps,
-        seconds=round(seconds, 1),
-        hours=round(seconds / 3600, 3),
+        # not rounded to a coarse unit: a seconds-long run must keep a duration above zero
+        seconds=round(seconds, 3),
+        hours=seconds / 3600,
         steps_per_second=round(trained / seconds, 3) if seconds > 0 else None,
         # mean of the last five logged training losses (each a mean over log_freq steps)
         final_loss=round(sum(tail) / len(tail), 5) if tail else None,
@@ -387,7 +388,7 @@ def train_policy(
         curve = [[first_log + i * log_freq, loss] for i, (_, loss) in enumerate(recorder.curve)]
         segment["loss_curve"] = [p for p in curve if p[0] <= step]
         segment["end_step"] = step
-        segment["seconds"] = round(time.perf_counter() - start, 1)
+        segment["seconds"] = round(time.perf_counter() - start, 3)
         output_dir.mkdir(parents=True, exist_ok=True)
         _write_json(record_file, _summarise(record))
 

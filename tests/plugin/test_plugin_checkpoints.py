@@ -115,3 +115,34 @@ def test_a_checkpoint_as_lerobot_train_writes_it_works_with_monitor_as_it_is(tmp
     assert info["monitor"]["overall"]["pfd"]["num_failures"] + info["monitor"]["overall"]["pfd"]["num_successes"] == 1
     traces = json.loads((tmp_path / "eval" / "monitor_traces.json").read_text())
     assert min(traces["episodes"][0]["monitors"]["pfd"]["raw"]) > 0
+
+
+def test_the_metaworld_robot_and_a_shipped_policy_agree_on_the_camera_without_a_rename_map():
+    from lerobot_env_pfd_gym.checkpoints import fix_robot_camera_args
+
+    from pfd_gym.policies.checkpoints import reference_policy_dir
+
+    for name in ("smolvla_mw4", "act_mw4"):
+        argv = ["lerobot-rollout", f"--policy.path={reference_policy_dir(name)}", "--robot.type=metaworld"]
+        assert fix_robot_camera_args(argv)
+        assert json.loads(argv[-1].split("=", 1)[1]) == {"observation.images.image": "observation.image"}
+    argv = ["lerobot-rollout", f"--policy.path={reference_policy_dir('act_mw4')}", "--robot.type=metaworld",
+            "--robot.camera_name=wrist"]
+    assert fix_robot_camera_args(argv) and argv[-1] == '--rename_map={"observation.images.wrist": "observation.image"}'
+
+
+def test_a_given_rename_map_another_robot_or_other_camera_names_are_left_to_lerobot(tmp_path):
+    from lerobot_env_pfd_gym.checkpoints import fix_robot_camera_args
+
+    from pfd_gym.policies.checkpoints import reference_policy_dir
+
+    shipped = f"--policy.path={reference_policy_dir('smolvla_mw4')}"
+    own = ['--rename_map={"observation.images.image": "observation.images.top"}']
+    for argv in (["x", shipped, "--robot.type=metaworld", *own], ["x", shipped, "--robot.type=so100_follower"]):
+        before = list(argv)
+        assert not fix_robot_camera_args(argv) and argv == before
+    config = json.loads((reference_policy_dir("smolvla_mw4") / "config.json").read_text())
+    config["input_features"]["observation.images.top"] = config["input_features"].pop("observation.image")
+    (tmp_path / "config.json").write_text(json.dumps(config))
+    argv = ["x", f"--policy.path={tmp_path}", "--robot.type=metaworld"]
+    assert not fix_robot_camera_args(argv) and len(argv) == 3

@@ -16,7 +16,6 @@ import pytest
 import pfd_gym.envs  # noqa: F401  (sets MUJOCO_GL before anything imports mujoco)
 
 LEROBOT_ROLLOUT = shutil.which("lerobot-rollout", path=str(Path(sys.executable).parent))
-RENAME = '--rename_map={"observation.images.image": "observation.image"}'
 
 
 def make_robot(tmp_path, **kw):
@@ -110,7 +109,7 @@ def rollout_cmd(checkpoint, tmp_path, *extra):
     return [
         LEROBOT_ROLLOUT, f"--policy.path={checkpoint}", "--policy.device=cpu", "--robot.type=metaworld",
         "--robot.task=drawer-open-v3", "--robot.seed=100", f"--robot.calibration_dir={tmp_path / 'calibration'}",
-        f"--robot.log_path={tmp_path / 'robot.jsonl'}", RENAME, "--dataset.repo_id=local/rollout_mw",
+        f"--robot.log_path={tmp_path / 'robot.jsonl'}", "--dataset.repo_id=local/rollout_mw",
         f"--dataset.root={tmp_path / 'ds'}", "--dataset.single_task=open the drawer", "--dataset.push_to_hub=false",
         "--dataset.video=false", "--dataset.fps=30", "--fps=30", "--play_sounds=false",
         "--return_to_initial_position=false", *extra,

@@ -135,7 +135,9 @@ def test_train_resume_continues_steps_and_loss_curve(tmp_path):
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000006", "000007", "last"]
 
     training = json.loads((export / "training.json").read_text())
-    assert training["steps"] == 7 and training["hours"] > 0 and training["loss_curve"] == record["loss_curve"]
+    assert training["steps"] == 7 and training["loss_curve"] == record["loss_curve"]
+    # the duration survives the export whatever the machine's speed (it once rounded to 0.0 hours)
+    assert training["seconds"] > 0 and training["hours"] == pytest.approx(training["seconds"] / 3600, rel=1e-3)
     assert training["weights_dtype"] == "float16" and len(training["commands"]) == 2
     config = json.loads((export / "config.json").read_text())
     assert config["vlm_model_name"] == "pfd_gym/assets/tiny_smolvlm"
