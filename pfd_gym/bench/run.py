@@ -5,7 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..files import to_jsonable, write_json
+from ..files import to_jsonable, write_atomic, write_json
 from .config import BenchConfig
 from .protocol import Bench
 from .report import markdown
@@ -35,7 +35,8 @@ def run_benchmark(config: BenchConfig, out: str | Path, workers: int = 1, progre
     results["figures"] = figures
     results = to_jsonable(results)
     write_json(out / "results.json", to_jsonable(results, nan_to_none=True))
-    (out / "results.md").write_text(render(results))
+    text = render(results)
+    write_atomic(out / "results.md", lambda tmp: Path(tmp).write_text(text))
     results["_computed"] = {k: list(v) for k, v in bench.executor.computed.items()}
     return results
 

@@ -33,6 +33,8 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from pfd_gym.files import write_atomic
+
 logger = logging.getLogger(__name__)
 
 CHECKPOINT = "meta/pfd_gym_durable.json"
@@ -48,14 +50,14 @@ class RecoveryError(RuntimeError):
 
 
 def write_json_atomic(path: Path, data) -> None:
-    """Write JSON so that a crash leaves the old file or the new one, never a torn one."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=1)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
+    """JSON that a crash leaves old or new, never torn; synced to the disk before the rename (a power cut too)."""
+    def write(tmp):
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+
+    write_atomic(path, write)
 
 
 def _fsync_tree(paths) -> None:
@@ -230,7 +232,7 @@ def recover_dataset(root: str | Path) -> Recovery:
     if (root / "images").is_dir():  # lerobot's staged frames of the episode in progress
         dropped.append("images/")
         shutil.rmtree(root / "images")
-    for stray in root.rglob("*.tmp"):
+    for stray in root.rglob(".*.tmp"):  # write_atomic's temporary files
         stray.unlink()
 
     already = not dropped and json.loads((root / INFO).read_text()).get("total_episodes") == n
@@ -256,9 +258,7 @@ def _restore_metadata(root: Path, ck: dict) -> None:
         current = _readable(tasks_path) if tasks_path.is_file() else None
         wanted = pd.DataFrame({"task_index": range(len(ck["tasks"]))}, index=pd.Index(ck["tasks"], name="task"))
         if current is None or current.num_rows != len(ck["tasks"]):
-            tmp = tasks_path.with_name(tasks_path.name + ".tmp")
-            wanted.to_parquet(tmp)
-            os.replace(tmp, tasks_path)
+            write_atomic(tasks_path, wanted.to_parquet)
     elif tasks_path.is_file():
         tasks_path.unlink()
 

@@ -1042,3 +1042,47 @@ def test_sigma_auto_is_the_deprecated_name_of_sweep():
         MINI.replace(sigma={"a": "auto"}).validate()
     # the command line keeps the name it was given (the results record it); the bench reads it as "sweep"
     assert _sigma("auto") == "auto" and _sigma("a=auto,b=sweep") == {"a": "auto", "b": "sweep"}
+
+
+@pytest.mark.slow
+def test_a_run_sigkilled_at_random_points_and_rerun_writes_the_uninterrupted_runs_results(tmp_path):
+    """pfd-bench killed with SIGKILL at random points of the mini configuration, then rerun, writes a results.json
+    identical to an uninterrupted run's but for its timing (every file it writes is written whole or not at all,
+    and a rerun skips the shards on disk)."""
+    import random
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    env = dict(os.environ, HF_HUB_OFFLINE="1")
+
+    def cmd(out):
+        return [sys.executable, "-m", "pfd_gym.bench.cli", *MINI_ARGS, "--out", str(out), "--quiet", "--workers", "1"]
+
+    def results(out):
+        data = json.loads((out / "results.json").read_text().replace(str(out), "OUT"))  # the command names --out
+        data.pop("timing")  # wall time and the jobs this process computed
+        return json.dumps(data, sort_keys=True)
+
+    t0 = time.perf_counter()
+    subprocess.run(cmd(tmp_path / "whole"), check=True, capture_output=True, env=env)
+    whole_seconds = time.perf_counter() - t0
+    rng, out, kills = random.Random(0), tmp_path / "killed", []
+    for _ in range(5):
+        delay = rng.uniform(2.0, whole_seconds)
+        proc = subprocess.Popen(cmd(out), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env)
+        try:
+            proc.wait(timeout=delay)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGKILL)
+            proc.wait()
+            kills.append(round(delay, 1))
+    subprocess.run(cmd(out), check=True, capture_output=True, env=env)
+    print(f"pfd-bench mini killed at {kills} s (an uninterrupted run: {whole_seconds:.0f} s)")
+    assert kills and results(out) == results(tmp_path / "whole")
+    def tables(out):  # results.md but for its wall-time line
+        text = (out / "results.md").read_text().replace(str(out), "OUT")
+        return [line for line in text.splitlines() if not line.startswith("Wall time")]
+
+    assert tables(out) == tables(tmp_path / "whole")
