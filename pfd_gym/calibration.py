@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
@@ -69,6 +70,10 @@ ADDED_SETTINGS: dict[str, Any] = {"aggregate": "padded_mean", "reduce": "mean", 
 CHECKED_WHEN_RECORDED = ("fitted_on",)
 
 
+class CalibrationRecordError(ValueError):
+    """A calibration record on disk that is truncated or corrupted (the message says how to make a new one)."""
+
+
 @dataclass
 class CalibrationRecord:
     """A threshold together with what it was calibrated for; saved as JSON.
@@ -86,6 +91,8 @@ class CalibrationRecord:
     policy: dict[str, Any] = field(default_factory=dict)
     scores: list[float] = field(default_factory=list)
     version: int = 1
+    #: sha256 of the record's other fields (written by `save`): a record changed on disk is refused
+    digest: str | None = None
 
     @classmethod
     def from_scores(cls, rollout_scores, alpha: float, monitor, policy: dict | None = None):
@@ -101,20 +108,58 @@ class CalibrationRecord:
             scores=scores,
         )
 
+    def _digest(self) -> str:
+        body = {k: v for k, v in asdict(self).items() if k != "digest"}
+        return hashlib.sha256(json.dumps(body, sort_keys=True).encode()).hexdigest()
+
     def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(asdict(self), indent=2, sort_keys=True) + "\n")
-        return path
+        """Write the record as JSON, whole or not at all (a crash leaves the old file), with its digest."""
+        from .files import write_atomic
+
+        self.digest = self._digest()
+        text = json.dumps(asdict(self), indent=2, sort_keys=True) + "\n"
+        return write_atomic(Path(path), lambda tmp: Path(tmp).write_text(text))
 
     @classmethod
     def load(cls, path: str | Path, monitor=None) -> "CalibrationRecord":
-        """Load a record; with ``monitor`` given, also :meth:`check` it."""
-        data = json.loads(Path(path).read_text())
+        """Load a record; with ``monitor`` given, also :meth:`check` it.
+
+        A record that is truncated or corrupted on disk (not JSON, fields of the wrong kind, contents that no
+        longer match its digest, or a threshold that is not the conformal threshold of its own scores) raises
+        `CalibrationRecordError`, which says so and how to make a new one.
+        """
+        remedy = ("make a new one with lerobot-eval --monitor.calibrate=<file> (or pfd-bench's calibration set), "
+                  "or restore the file from a copy")
+        try:
+            data = json.loads(Path(path).read_text())
+        except UnicodeDecodeError as err:
+            raise CalibrationRecordError(f"calibration record {path} is corrupted (not text: {err}); {remedy}") from None
+        except json.JSONDecodeError as err:
+            raise CalibrationRecordError(f"calibration record {path} is truncated or corrupted (not valid JSON: "
+                                         f"{err}); {remedy}") from None
+        if not isinstance(data, dict):
+            raise CalibrationRecordError(f"{path} is not a pfd-gym calibration record (a JSON {type(data).__name__})")
         missing = {"threshold", "alpha", "num_rollouts", "monitor"} - set(data)
         if missing:
             raise ValueError(f"{path} is not a pfd-gym calibration record (missing {sorted(missing)})")
+        unknown = set(data) - {f.name for f in fields(cls)}
+        if unknown:
+            raise CalibrationRecordError(f"calibration record {path} has fields no version wrote ({sorted(unknown)}); "
+                                         f"it is corrupted: {remedy}")
         record = cls(**data)
+        if record.digest is not None and record.digest != record._digest():
+            raise CalibrationRecordError(f"calibration record {path} is corrupted: its contents do not match its "
+                                         f"digest (changed after it was written); {remedy}")
+        try:
+            threshold = float(record.threshold)
+            consistent = math.isfinite(threshold) and (
+                not record.scores or threshold == conformal_threshold(record.scores, record.alpha))
+        except (TypeError, ValueError):
+            consistent = False
+        if not consistent:
+            raise CalibrationRecordError(f"calibration record {path} is corrupted: its threshold {record.threshold!r} "
+                                         f"is not the conformal threshold of its own scores at alpha "
+                                         f"{record.alpha!r}; {remedy}")
         if monitor is not None:
             record.check(monitor)
         return record

@@ -5,6 +5,8 @@ Every function takes numpy arrays or torch tensors and returns the same kind.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 
@@ -147,6 +149,10 @@ def sliding_window(u: ArrayLike, window: int = 5, aggregate: str = "padded_mean"
         raise ValueError(f"window must be >= 1, got {window}")
     if u.ndim != 1:
         raise ValueError(f"sliding_window expects a 1-D sequence of raw scores, got shape {tuple(u.shape)}")
+    if not isinstance(u, torch.Tensor) and np.isnan(np.asarray(u, dtype=float)).any():
+        # unscored inferences (NaN): RunningWindow's rule, the same values as the live wrappers
+        w = RunningWindow(window, aggregate)
+        return np.array([w.push(x) for x in np.asarray(u, dtype=float)])
     if aggregate == "cusum":
         # Lindley's recursion in closed form: S_t = C_t - min(0, C_1, ..., C_t), C the cumulative sum
         if isinstance(u, torch.Tensor):
@@ -199,12 +205,21 @@ class RunningWindow:
         self.trace: list[float] = []
 
     def push(self, u: float) -> float:
-        self.raw.append(float(u))
+        """U_t after u_t. An unscored inference (u_t NaN, the monitor failed on it) has U_t NaN, so no alarm,
+        and the later U_t leave it out: the window's scored values only (``padded_mean`` still divides by
+        T_w), and ``cusum`` goes on from the last U_t it had."""
+        u = float(u)
+        self.raw.append(u)
+        if math.isnan(u):
+            self.trace.append(math.nan)
+            return math.nan
         if self.aggregate == "cusum":
-            value = max(0.0, (self.trace[-1] if self.trace else 0.0) + float(u))
+            previous = next((x for x in reversed(self.trace) if not math.isnan(x)), 0.0)
+            value = max(0.0, previous + u)
             self.trace.append(value)
             return value
         last = self.raw if self.aggregate == "running_mean" else self.raw[-self.window :]
+        last = [x for x in last if not math.isnan(x)]
         if self.aggregate == "max":
             value = max(last)
         else:
@@ -214,8 +229,14 @@ class RunningWindow:
 
     @property
     def max(self) -> float:
-        """U_max of the stream so far (NaN before the first push)."""
-        return max(self.trace) if self.trace else float("nan")
+        """U_max of the stream so far, over the scored inferences (NaN before the first)."""
+        return nanmax(self.trace)
+
+
+def nanmax(values) -> float:
+    """The largest value that is not NaN (NaN when there is none): U_max over the scored inferences."""
+    finite = [float(x) for x in values if not math.isnan(float(x))]
+    return max(finite) if finite else math.nan
 
 
 #: ACE's grid for one horizon step starts this fraction of the K points' spread below their

@@ -64,6 +64,10 @@ class MonitorConfig:
     # activation_noise, stac, ensemble).
     # `async` is a Python keyword, so the field is `asynchronous` and --monitor.async is mapped onto it.
     asynchronous: bool = False
+    # When the monitor cannot score an inference (its forward raised, its worker failed, the observation holds
+    # NaN or inf): "stop" ends the run with the error; "continue" executes the policy's own chunk, logs a warning
+    # and records the inference as unscored (NaN score columns, no alarm). The action is the policy's either way.
+    on_error: str = "stop"
     # ACE: the env's action scale for delta actions (Meta-World: 0.01, pfd_gym.envs.METAWORLD_ACTION_SCALE);
     # None treats actions as absolute. Delta positions are unnormalised with the policy's processor statistics.
     ace_scale: float | None = 0.01
@@ -187,6 +191,10 @@ def parse_monitor_args(args: list[str], prog: str = "lerobot-eval") -> MonitorCo
     except ValueError as err:
         sys.stderr.write(f"{prog}: error: {err}\n")
         sys.exit(2)
+    from pfd_gym.wrapper.tap import ON_ERROR
+
+    if cfg.on_error not in ON_ERROR:
+        _refuse(prog, f"--monitor.on_error must be one of {', '.join(ON_ERROR)}, got {cfg.on_error!r}")
     if cfg.calibration and cfg.threshold is not None:
         sys.stderr.write(f"{prog}: error: give --monitor.calibration=<file> or --monitor.threshold=<float>, not both\n")
         sys.exit(2)

@@ -17,6 +17,7 @@ Traces file ``monitor_traces.json``::
 from __future__ import annotations
 
 import json
+import math
 from collections import defaultdict
 from pathlib import Path
 
@@ -25,6 +26,7 @@ import numpy as np
 from pfd_gym.calibration import CalibrationRecord
 from pfd_gym.evaluation import windowed
 from pfd_gym.metrics import first_alarm, summarize
+from pfd_gym.scoring import nanmax
 
 from .session import MonitorSession, to_jsonable
 
@@ -38,7 +40,7 @@ def _section(name, settings, episodes, threshold, window, aggregate="padded_mean
     if threshold is None:
         from pfd_gym.metrics import auroc
 
-        u_max = [float(np.max(t)) if len(t) else float("nan") for t in traces]
+        u_max = [nanmax(t) for t in traces]  # over the scored inferences (--monitor.on_error=continue)
         metrics = {"auroc": auroc(u_max, failed), "balanced_accuracy": None, "tpr": None, "tnr": None,
                    "detection_time": None, "threshold": None,
                    "num_failures": int(sum(failed)), "num_successes": int(len(failed) - sum(failed))}
@@ -49,7 +51,7 @@ def _section(name, settings, episodes, threshold, window, aggregate="padded_mean
 
 def _trace(raw: list, cfg, threshold) -> dict:
     score = windowed([raw], cfg.window, cfg.aggregate)[0]
-    return {"raw": raw, "score": [float(x) for x in score], "max_score": float(np.max(score)) if raw else None,
+    return {"raw": raw, "score": [float(x) for x in score], "max_score": None if math.isnan(nanmax(score)) else nanmax(score),
             "first_alarm": None if threshold is None else first_alarm(score, threshold)}
 
 
@@ -60,7 +62,8 @@ def write(session: MonitorSession, output_dir: str | Path) -> dict:
     if cfg.calibrate:
         (name,) = cfg.names
         successes = [e for e in session.episodes if e.success]
-        u_max = [float(np.max(t)) for t in windowed([e.raw[name] for e in successes], cfg.window, cfg.aggregate) if len(t)]
+        u_max = [m for t in windowed([e.raw[name] for e in successes], cfg.window, cfg.aggregate)
+                 if not math.isnan(m := nanmax(t))]
         record = CalibrationRecord.from_scores(u_max, cfg.alpha, session.settings()[name],
                                                policy=_policy_description(session))
         record.save(cfg.calibrate)

@@ -37,8 +37,8 @@ from pathlib import Path
 import numpy as np
 
 from pfd_gym.data import columns as C
-from pfd_gym.data.durable import write_json_atomic
-from pfd_gym.scoring import RunningWindow
+from pfd_gym.data.durable import full_disk_error, write_json_atomic
+from pfd_gym.scoring import RunningWindow, nanmax
 
 from .eval_recording import DatasetFactory
 from .options import MonitorConfig
@@ -150,7 +150,7 @@ class RolloutMonitor:
         runner = AsyncMonitor(monitor) if self.cfg.asynchronous else None
         # sync: the control thread calls select_action; rtc: the engine's thread calls predict_action_chunk
         # with its guidance, which RTCTap hands to every variant
-        self.tap = (RTCTap if self.engine == "rtc" else PolicyTap)(policy, monitor, runner)
+        self.tap = (RTCTap if self.engine == "rtc" else PolicyTap)(policy, monitor, runner, on_error=self.cfg.on_error)
         self.tap.attach()
         self.strategy, self.strategy_type = strategy, strategy_type
         self.dataset = dataset = ctx.data.dataset
@@ -179,10 +179,16 @@ class RolloutMonitor:
             if size:
                 self._take(wait=True)
                 C.set_end_reason(buffer, self._end_reason())
-            _original(*args, **kwargs)
-            if size:
-                self._episode_saved(size)  # the record first: recovery cuts it back to the durable episodes
-                self.durable.after_save()
+            try:
+                _original(*args, **kwargs)
+                if size:
+                    self._episode_saved(size)  # the record first: recovery cuts it back to the durable episodes
+                    self.durable.after_save()
+            except Exception as err:
+                full = full_disk_error(self.dataset_root, err, f"episode {self.episode}")
+                if full is not None:
+                    raise full from err
+                raise
 
         def clear_episode_buffer(*args, _original=original_clear, **kwargs):
             _original(*args, **kwargs)
@@ -262,7 +268,8 @@ class RolloutMonitor:
             "end_reason": self._end_reason(),
             "raw_score_trace": list(self.window.raw),
             "score_trace": trace,
-            "max_score": max(trace) if trace else None,
+            "max_score": None if math.isnan(nanmax(trace)) else nanmax(trace),
+            "unscored_inferences": sum(math.isnan(u) for u in self.window.raw),
             "first_alarm": self.alarm_inference,
             "alarm_frame": self.alarm_frame,
             "handover_frame": self.handover_frame,

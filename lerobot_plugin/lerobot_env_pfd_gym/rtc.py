@@ -126,9 +126,9 @@ class RTCTap(PolicyTap):
       ``stale``.
     """
 
-    def __init__(self, policy, monitor, runner=None):
+    def __init__(self, policy, monitor, runner=None, on_error: str = "stop"):
         check_rtc_policy(policy)
-        super().__init__(policy, monitor, runner)
+        super().__init__(policy, monitor, runner, on_error=on_error)
         self.others = [m for m in self.monitor.scoring_modules() if m is not policy]
         for other in self.others:
             check_rtc_policy(other)

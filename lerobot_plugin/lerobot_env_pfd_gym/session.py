@@ -214,6 +214,7 @@ class MonitorSession:
             window=self.cfg.window,
             aggregate=self.cfg.aggregate,
             asynchronous=self.cfg.asynchronous and self.online,
+            on_error=self.cfg.on_error,
         )
         recording = None
         if kwargs.get("recording_dir") is not None and kwargs.get("env_features") is not None:

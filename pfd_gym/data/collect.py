@@ -42,7 +42,7 @@ from pfd_gym.policies.loading import load_policy
 from pfd_gym.seeds import COLLECT_SEED_BASE, SEEDS_PER_TASK
 
 from . import columns as C
-from .durable import DurableEpisodes, recover_dataset, write_json_atomic
+from .durable import DurableEpisodes, full_disk_error, recover_dataset, write_json_atomic
 from .record import ACTION_KEY, FPS, IMAGE_KEY, STATE_KEY, dataset_features
 from .video import video_backend
 
@@ -286,6 +286,7 @@ def collect(
     repo_id: str | None = None,
     overwrite: bool = False,
     resume: bool = False,
+    on_error: str = "stop",
     progress: bool = True,
 ) -> CollectResult:
     """Run the monitored `policy` for `episodes_per_task` episodes per task; write a LeRobotDataset at `root`.
@@ -304,6 +305,11 @@ def collect(
     crashed or stopped collection at `root` made with the same arguments and
     collects only the episodes it lacks; seeds being a function of the episode,
     the result is the dataset an uninterrupted run writes.
+
+    `on_error` (`pfd_gym.wrapper.tap.ON_ERROR`): what happens when the monitor
+    cannot score an inference. ``"stop"`` ends the collection with the error
+    (the finished episodes are kept); ``"continue"`` executes the policy's own
+    chunk and records the inference as unscored (NaN in the score columns).
     """
     import gymnasium as gym
     from lerobot.datasets import LeRobotDataset
@@ -412,7 +418,7 @@ def collect(
             )
             wrapper = PFDMonitorWrapper(
                 env, loaded.policy, mon, threshold=threshold, terminate_on_alarm=terminate_on_alarm,
-                window=options.window, aggregate=options.aggregate,
+                window=options.window, aggregate=options.aggregate, on_error=on_error,
             )
             takeover = None
             if handover:
@@ -421,11 +427,17 @@ def collect(
                 for e in range(max(0, done - j * episodes_per_task), episodes_per_task):
                     frames, ep = run_episode(wrapper, loaded, collect_seed(j, e, first_seed), handover=takeover)
                     ep.episode_index = len(episodes)
-                    _add_episode(dataset, frames, ep)
-                    episodes.append(ep)
-                    # the record first: a crash between the two leaves it one episode ahead, and recovery cuts it back
-                    write_info(complete=False)
-                    durable.after_save()  # from here a crash cannot lose this episode
+                    try:
+                        _add_episode(dataset, frames, ep)
+                        episodes.append(ep)
+                        # the record first: a crash between the two leaves it one episode ahead; recovery cuts it back
+                        write_info(complete=False)
+                        durable.after_save()  # from here a crash cannot lose this episode
+                    except Exception as err:
+                        full = full_disk_error(root, err, f"episode {ep.episode_index}")
+                        if full is not None:
+                            raise full from err
+                        raise
                     bar.update(1)
                     bar.set_postfix(task=task, end=ep.end_reason)
             finally:
@@ -499,6 +511,9 @@ def main(argv: list[str] | None = None) -> None:
     what.add_argument("--overwrite", action="store_true", help="replace the dataset at --root")
     what.add_argument("--resume", action="store_true", help="continue the collection at --root (after a crash or a "
                       "stop: its finished episodes are kept, the missing ones collected)")
+    parser.add_argument("--on-error", default="stop", choices=("stop", "continue"), help="when the monitor cannot "
+                        "score an inference: stop the collection, or go on with that inference unscored (NaN scores, "
+                        "a warning in the log); the executed action is the policy's either way")
     args = parser.parse_args(argv)
     warnings.filterwarnings("ignore", message="Constant")  # Meta-World's expert gains
 
@@ -526,6 +541,7 @@ def main(argv: list[str] | None = None) -> None:
         repo_id=args.repo_id,
         overwrite=args.overwrite,
         resume=args.resume,
+        on_error=args.on_error,
     )
     eps = result.episodes
     print(

@@ -26,6 +26,7 @@ loads it, and ``LeRobotDataset.resume`` continues recording into it
 from __future__ import annotations
 
 import argparse
+import errno
 import json
 import logging
 import os
@@ -122,6 +123,28 @@ class DurableEpisodes:
             "stats": json.loads((root / STATS).read_text()) if (root / STATS).is_file() else None,
             "tasks": _task_list(meta.tasks),
         })
+
+
+#: below this much free space a failure to save is reported as a full disk (lerobot's image writer logs
+#: ENOSPC and goes on; the save then fails on an unreadable image)
+FULL_DISK_BYTES = 1 << 20
+
+
+def full_disk_error(root: Path, err: BaseException, what: str) -> OSError | None:
+    """An ``OSError(ENOSPC)`` that says what happened and what to do, when saving `what` failed on a full disk."""
+    cause, full = err, False
+    while cause is not None and not full:
+        full = isinstance(cause, OSError) and cause.errno == errno.ENOSPC
+        cause = cause.__cause__ or cause.__context__
+    try:
+        full = full or shutil.disk_usage(root).free < FULL_DISK_BYTES
+    except OSError:
+        pass
+    if not full:
+        return None
+    return OSError(errno.ENOSPC, f"no space left on the device of {root} while saving {what} ({err!r}); the "
+                                 f"episodes saved before it are kept: free some space, then pfd-recover-dataset "
+                                 f"{root} (or resume the recording, which recovers it first)")
 
 
 def _task_list(tasks) -> list[str]:

@@ -223,6 +223,9 @@ class AsyncMonitor:
         self._stream = None
         self._closed = False
         self._finalizer = None
+        #: raise a failed score at the next call (the default); False: it stays in its PendingScore only
+        #: (`PolicyTap`'s ``on_error="continue"`` turns it into an unmonitored inference)
+        self.raise_failures = True
 
     # ---- the monitor's own face
     @property
@@ -300,7 +303,7 @@ class AsyncMonitor:
 
     def _raise_failure(self) -> None:
         failed, self._failure = self._failure, None
-        if failed is not None:
+        if failed is not None and self.raise_failures:
             failed.result()  # raises WorkerError from the worker's exception
 
     def _check_usable(self) -> None:

@@ -11,7 +11,7 @@ from torch import nn
 
 from ..metrics import first_alarm
 from ..monitors import Monitor
-from ..scoring import RunningWindow
+from ..scoring import RunningWindow, nanmax
 from .tap import PolicyTap, build_runner, resolve_threshold
 
 
@@ -39,6 +39,8 @@ class PFDMonitorWrapper(gym.Wrapper):
     - ``pfd_score_delay``: the alarm's delay, in env steps: how many steps after the
       step its chunk started on the latest score arrived (always 0 in the synchronous mode)
     - ``pfd_pending``: inferences made whose scores have not arrived yet (0 in the synchronous mode)
+    - ``pfd_unscored``: inferences of this episode the monitor could not score (``on_error="continue"``;
+      their ``pfd_raw_score`` and ``pfd_score`` are NaN and raise no alarm)
     - ``pfd_episode`` (only on the last step of an episode): ``score_trace`` (U_t per
       inference), ``raw_score_trace``, ``max_score`` (U_max), ``first_alarm`` (1-based or None)
 
@@ -59,6 +61,11 @@ class PFDMonitorWrapper(gym.Wrapper):
             executes; scores then arrive ``pfd_score_delay`` steps late, and all
             of an episode's scores are in by its last step (which waits for them).
             The scores and the executed actions are the synchronous mode's.
+        on_error: when the monitor cannot score an inference (its forward raised, its worker failed,
+            the observation holds NaN or inf): ``"stop"`` raises `pfd_gym.wrapper.tap.MonitorFault`
+            (the inference's action is never returned), ``"continue"`` returns the policy's own
+            chunk, logs a warning and reports the inference as unscored. The executed action is the
+            unmonitored policy's either way.
 
     Example (``policy`` and its ``preprocessor``: a lerobot SmolVLA and its
     pre-processor, e.g. ``pfd_gym.policies.load_reference_policy("smolvla_mw4")``):
@@ -88,6 +95,7 @@ class PFDMonitorWrapper(gym.Wrapper):
         window: int = 5,
         asynchronous: bool = False,
         aggregate: str = "padded_mean",
+        on_error: str = "stop",
     ):
         if is_vector_env(env):
             raise TypeError(
@@ -104,7 +112,7 @@ class PFDMonitorWrapper(gym.Wrapper):
         # env steps of the episode so far, in a cell the tap reads: a reference to self would keep
         # the wrapper alive through the policy (which holds the tap) and defeat the finalizer
         self._clock = clock = [0]
-        self._tap = PolicyTap(policy, self.monitor, runner, stamp=lambda: clock[0])
+        self._tap = PolicyTap(policy, self.monitor, runner, stamp=lambda: clock[0], on_error=on_error)
         self._tap.attach()
         self._finalizer = weakref.finalize(self, self._tap.release)
         self._new_episode()
@@ -132,6 +140,7 @@ class PFDMonitorWrapper(gym.Wrapper):
             f"{p}terminated": terminated_by_alarm,
             f"{p}score_delay": self._delay,
             f"{p}pending": self._tap.outstanding,
+            f"{p}unscored": sum(math.isnan(u) for u in self.window.raw),
         }
 
     def episode_summary(self) -> dict[str, Any]:
@@ -140,7 +149,7 @@ class PFDMonitorWrapper(gym.Wrapper):
         return {
             "score_trace": trace,
             "raw_score_trace": list(self.window.raw),
-            "max_score": max(trace) if trace else math.nan,
+            "max_score": nanmax(trace),
             "first_alarm": first_alarm(trace, self.threshold),
         }
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import math
 import warnings
 from dataclasses import dataclass
@@ -9,26 +10,70 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+import torch
 from torch import nn
 
 from ..calibration import CalibrationRecord, settings_for
 from ..monitors import AsyncMonitor, Monitor, PendingScore, make_monitor
+from ..monitors.asynchronous import WorkerError
+
+#: What a monitored run does when the monitor cannot score an inference (its forward raised, the
+#: asynchronous worker failed, the observation holds NaN or inf): ``"stop"`` raises `MonitorFault` (the run
+#: stops; the inference's action is never returned), ``"continue"`` returns the unmonitored policy's own
+#: chunk, logs a warning and reports u_t = NaN for that inference (U_t NaN too, so no alarm; later U_t
+#: leave it out, `pfd_gym.scoring.RunningWindow`).
+ON_ERROR = ("stop", "continue")
+
+logger = logging.getLogger("pfd_gym")
+
+
+class MonitorFault(RuntimeError):
+    """The monitor could not score an inference (``on_error="stop"``); the cause is chained. No action of the
+    policy was changed: the chunk of this inference was never returned."""
 
 
 @dataclass
 class Inference:
     """One chunk the tap computed: its raw score (an array, or a `PendingScore` in the asynchronous mode)
-    and what the wrapper stamped it with when it was made (e.g. the env step)."""
+    and what the wrapper stamped it with when it was made (e.g. the env step). ``fault``: why it has no
+    score (``on_error="continue"``), else None."""
 
     score: Any
     stamp: Any = None
+    fault: str | None = None
+    batch_size: int = 1
+    tolerate: bool = False
 
     def ready(self) -> bool:
         return not isinstance(self.score, PendingScore) or self.score.done()
 
     def value(self) -> np.ndarray:
-        u = self.score.result() if isinstance(self.score, PendingScore) else self.score
+        if self.fault is not None:
+            return np.full(self.batch_size, np.nan, dtype=np.float32)
+        if isinstance(self.score, PendingScore):
+            try:
+                u = self.score.result()
+            except WorkerError as err:
+                if not self.tolerate:
+                    raise MonitorFault(f"the monitor's worker failed on inference {self.score.index}: "
+                                       f"{err.__cause__!r}") from err
+                self.fault = f"worker: {err.__cause__!r}"
+                logger.warning("pfd-gym: the monitor's worker failed on inference %d (%r); that inference is "
+                               "unmonitored (u = NaN), the run goes on", self.score.index, err.__cause__)
+                return self.value()
+        else:
+            u = self.score
         return u.detach().float().cpu().numpy()
+
+
+def non_finite_inputs(batch: dict) -> list[str]:
+    """The keys of ``batch`` whose float tensors hold NaN or inf (the monitor cannot score such an input)."""
+    return [k for k, v in batch.items() if isinstance(v, torch.Tensor) and v.is_floating_point()
+            and not bool(torch.isfinite(v).all())]
+
+
+def _batch_size(batch: dict, chunk) -> int:
+    return int(chunk.shape[0]) if hasattr(chunk, "shape") else 1
 
 
 class PolicyTap:
@@ -51,11 +96,19 @@ class PolicyTap:
         monitor: Monitor,
         runner: AsyncMonitor | None = None,
         stamp: Callable[[], Any] | None = None,
+        on_error: str = "stop",
     ):
+        if on_error not in ON_ERROR:
+            raise ValueError(f"on_error must be one of {', '.join(ON_ERROR)}, got {on_error!r}")
         self.policy = policy
         self.monitor = monitor
         self.runner = runner
         self.stamp = stamp
+        self.on_error = on_error
+        #: inferences the monitor could not score (``on_error="continue"``), since attach
+        self.faults = 0
+        if runner is not None:
+            runner.raise_failures = on_error == "stop"  # "continue": a failed score is NaN, the worker goes on
         self.method = monitor.adapter.chunk_method
         self.pending: list[Inference] = []
         self._saved = None
@@ -81,17 +134,40 @@ class PolicyTap:
                     f"call the policy without them"
                 )
             stamp = self.stamp() if self.stamp is not None else None
-            if self.runner is not None:
-                chunk, pending = self.runner.predict_prepared(batch, noise)
-                self.pending.append(Inference(pending, stamp))
-            else:
-                chunk, u = self.monitor.predict_prepared(batch, noise)
-                self.pending.append(Inference(u.detach(), stamp))
-            return chunk
+            tolerate = self.on_error == "continue"
+            rng = torch.random.get_rng_state()  # the fallback draws the noise the unmonitored policy would
+            try:
+                bad = non_finite_inputs(batch)
+                if bad:
+                    raise ValueError(f"the observation holds NaN or inf in {', '.join(bad)}")
+                if self.runner is not None:
+                    chunk, pending = self.runner.predict_prepared(batch, noise)
+                    self.pending.append(Inference(pending, stamp, tolerate=tolerate))
+                else:
+                    chunk, u = self.monitor.predict_prepared(batch, noise)
+                    self.pending.append(Inference(u.detach(), stamp))
+                return chunk
+            except Exception as err:  # noqa: BLE001 -- the monitor's failure, never the robot's action
+                if not tolerate:
+                    raise MonitorFault(f"{self.monitor.name} could not score this inference: {err} (on_error='stop'; "
+                                       f"on_error='continue' goes on unmonitored)") from err
+                torch.random.set_rng_state(rng)
+                chunk = self._unmonitored(batch, noise)
+                self.faults += 1
+                self.pending.append(Inference(None, stamp, fault=repr(err), batch_size=_batch_size(batch, chunk)))
+                logger.warning("pfd-gym: %s could not score an inference (%r); it is unmonitored (u = NaN) and the "
+                               "policy's own chunk is executed", self.monitor.name, err)
+                return chunk
 
         setattr(self.policy, self.method, monitored_chunk)
         self.policy._pfd_tap = self
         self.attached = True
+
+    def _unmonitored(self, batch, noise):
+        """The policy's own chunk method, as if no monitor were attached."""
+        own = self._saved if self._had_own else getattr(type(self.policy), self.method).__get__(self.policy)
+        with torch.no_grad():
+            return own(batch, noise=noise) if noise is not None else own(batch)
 
     def detach(self) -> None:
         if not self.attached:

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import math
 import weakref
 from typing import Any
 
@@ -13,7 +12,7 @@ from torch import nn
 
 from ..metrics import first_alarm
 from ..monitors import Monitor
-from ..scoring import RunningWindow
+from ..scoring import RunningWindow, nanmax
 from .tap import PolicyTap, build_runner, resolve_threshold
 
 
@@ -67,6 +66,8 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
     ``asynchronous=True`` scores off the critical path, as for the single-env
     wrapper; ``pfd_score_delay`` and ``pfd_pending`` are then per sub-env, and a
     step on which any sub-env's episode ends waits for the outstanding scores.
+    ``on_error`` as for the single-env wrapper: an inference the monitor cannot
+    score is unscored for every sub-env (NaN scores, no alarm).
 
     Example (``policy`` and ``preprocessor`` as for :class:`PFDMonitorWrapper`):
         >>> import gymnasium as gym
@@ -94,6 +95,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         window: int = 5,
         asynchronous: bool = False,
         aggregate: str = "padded_mean",
+        on_error: str = "stop",
     ):
         if isinstance(env, gym.vector.VectorEnv):
             super().__init__(env)
@@ -129,7 +131,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         self._state = state = {"steps": 0, "episodes": np.zeros(n, dtype=int), "prev_done": self._prev_done}
         self._tap = PolicyTap(
             policy, self.monitor, runner,
-            stamp=lambda: (state["steps"], state["episodes"].copy(), state["prev_done"].copy()),
+            stamp=lambda: (state["steps"], state["episodes"].copy(), state["prev_done"].copy()), on_error=on_error,
         )
         self._tap.attach()
         self._finalizer = weakref.finalize(self, self._tap.release)
@@ -152,7 +154,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
         return {
             "score_trace": trace,
             "raw_score_trace": list(self.windows[i].raw),
-            "max_score": max(trace) if trace else math.nan,
+            "max_score": nanmax(trace),
             "first_alarm": first_alarm(trace, self.threshold),
         }
 
@@ -171,6 +173,7 @@ class PFDMonitorVectorWrapper(gym.vector.VectorWrapper):
             f"{p}terminated": np.zeros(n, dtype=bool),
             f"{p}score_delay": self._delays.copy(),
             f"{p}pending": np.full(n, self._tap.outstanding),
+            f"{p}unscored": np.array([int(np.isnan(w.raw).sum()) for w in self.windows]),
         }
         return values
 
