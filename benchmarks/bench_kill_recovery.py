@@ -5,8 +5,10 @@
 
 ``pfd-collect`` (the tiny random SmolVLA, 2 tasks x 3 episodes of 16 steps):
 one uninterrupted run is the reference. Then a run is started, killed with
-SIGKILL after a random delay (uniform over the reference run's wall time, so
-start-up, recording, saving and the final write are all hit), recovered with
+SIGKILL at a random moment (a fifth of the kills in the first 3 s of start-up,
+the others at a uniform moment of the recording, counted from the durable
+checkpoint's first write and as long as the reference's recording, so episodes,
+saves and the final write are all hit), recovered with
 `pfd_gym.data.durable.recover_dataset`, loaded with ``LeRobotDataset`` and
 compared with the reference, then continued with ``--resume`` and killed
 again, until the run completes; a completed run is compared whole and a new
@@ -89,21 +91,51 @@ def tiny_checkpoint(out: Path) -> Path:
     return out
 
 
-def run_killed(cmd: list[str], env: dict, delay: float | None, log: Path) -> tuple[bool, float]:
-    """Run `cmd`; SIGKILL it after `delay` s (None: let it finish). (finished by itself, seconds it ran)."""
+def _mtime(path: Path) -> int | None:
+    try:
+        return path.stat().st_mtime_ns
+    except OSError:
+        return None
+
+
+def run_killed(cmd: list[str], env: dict, delay: float | None, log: Path, after: Path | None = None,
+               ) -> tuple[bool, float, float | None]:
+    """Run `cmd`; SIGKILL it `delay` s after it starts, or `delay` s after it (re)writes the file `after` (the
+    durable checkpoint, written when the recording starts); None: let it finish.
+
+    Returns (finished by itself, seconds it ran, seconds until `after` was written, or None)."""
     t0 = time.perf_counter()
     log.parent.mkdir(parents=True, exist_ok=True)
+    seen = None
     with open(log, "ab") as out:
         proc = subprocess.Popen(cmd, stdout=out, stderr=subprocess.STDOUT, env=env)
+        if after is not None:
+            mark = _mtime(after)
+            while proc.poll() is None and _mtime(after) == mark:
+                time.sleep(0.01)
+            seen = time.perf_counter() - t0 if _mtime(after) != mark else None
         try:
             proc.wait(timeout=delay)
         except subprocess.TimeoutExpired:
             proc.send_signal(signal.SIGKILL)
             proc.wait()
-            return False, time.perf_counter() - t0
+            return False, time.perf_counter() - t0, seen
     if proc.returncode != 0:
         raise RuntimeError(f"{cmd[0]} exited with {proc.returncode}; see {log}")
-    return True, time.perf_counter() - t0
+    return True, time.perf_counter() - t0, seen
+
+
+#: share of the kills that hit the start-up (before the recording's first checkpoint); the others hit a uniform
+#: moment of the recording itself (episodes, saves, the final write)
+STARTUP_SHARE = 0.2
+STARTUP_S = 3.0
+
+
+def kill_moment(rng: random.Random, recording_s: float) -> tuple[str, float]:
+    """(phase, delay): ("start-up", s after the start) or ("recording", s after the first checkpoint)."""
+    if rng.random() < STARTUP_SHARE:
+        return "start-up", rng.uniform(0.0, STARTUP_S)
+    return "recording", rng.uniform(0.0, recording_s)
 
 
 def frames(root: Path, repo_id: str) -> list[dict]:
@@ -138,24 +170,27 @@ def reported_rollout_episodes(log_text: str) -> int:
 
 
 def kill_collect(kills: int, rng: random.Random, work: Path) -> list[dict]:
-    from pfd_gym.data.durable import recover_dataset
+    from pfd_gym.data.durable import CHECKPOINT, recover_dataset
 
     repo = "pfd_gym/ds"
     reference_root = work / "reference" / "ds"
-    _, reference_seconds = run_killed(collect_cmd(reference_root, resume=False), _env(work / "reference"), None,
-                                      work / "reference.log")
+    _, seconds, started = run_killed(collect_cmd(reference_root, resume=False), _env(work / "reference"), None,
+                                     work / "reference.log", after=reference_root / CHECKPOINT)
+    recording_s = seconds - started
     reference = frames(reference_root, repo)
     rows, run_no, resume = [], 0, False
     run = work / f"collect_{run_no}"
-    while len(rows) < kills:
-        delay = rng.uniform(0.0, reference_seconds)
+    while sum(r["kill"] is not None for r in rows) < kills:
+        phase, delay = kill_moment(rng, recording_s)
         log = run / "log.txt"
         run.mkdir(parents=True, exist_ok=True)
         before = log.read_text() if log.exists() else ""
-        finished, seconds = run_killed(collect_cmd(run / "ds", resume), _env(run), delay, log)
+        finished, seconds, _ = run_killed(collect_cmd(run / "ds", resume), _env(run), delay, log,
+                                          after=None if phase == "start-up" else run / "ds" / CHECKPOINT)
         if finished:
             ok = same_frames(frames(run / "ds", repo), reference)
-            rows.append({"recorder": "pfd-collect", "kill": None, "delay_s": round(delay, 2), "completed": True,
+            rows.append({"recorder": "pfd-collect", "kill": None, "phase": phase, "delay_s": round(delay, 2),
+                         "completed": True,
                          "reported": None, "recovered": None, "frames_equal": ok})
             if not ok:
                 raise AssertionError(f"the completed run {run} differs from the reference")
@@ -164,36 +199,40 @@ def kill_collect(kills: int, rng: random.Random, work: Path) -> list[dict]:
             continue
         text = log.read_text()[len(before):]
         reported = reported_collect_episodes(text)
-        if not (run / "ds" / "meta" / "info.json").is_file():
-            recovered, ok = 0, True  # killed before the dataset was created: nothing to recover
+        if not (run / "ds" / CHECKPOINT).is_file():
+            recovered, ok = 0, True  # killed before the recording started: nothing to recover
         else:
             recovered = recover_dataset(run / "ds").episodes
             got = frames(run / "ds", repo) if recovered else []
             ok = same_frames(got, episodes_of(reference, recovered))
-        row = {"recorder": "pfd-collect", "kill": len(rows) + 1, "delay_s": round(delay, 2), "completed": False,
-               "reported": reported, "recovered": recovered, "frames_equal": ok}
+        row = {"recorder": "pfd-collect", "kill": sum(r["kill"] is not None for r in rows) + 1, "phase": phase,
+               "delay_s": round(delay, 2), "completed": False, "reported": reported, "recovered": recovered,
+               "frames_equal": ok}
         rows.append(row)
         if recovered < row["reported"] or not ok:
             raise AssertionError(f"kill {row}: a finished episode was lost or changed ({run})")
-        resume = (run / "ds" / "meta" / "info.json").is_file()
+        resume = True  # --resume continues whatever the kill left, or starts afresh where nothing was recorded
     return [r for r in rows if r["kill"] is not None]
 
 
 def kill_rollout(kills: int, rng: random.Random, work: Path, checkpoint: Path) -> list[dict]:
-    from pfd_gym.data.durable import recover_dataset
+    from pfd_gym.data.durable import CHECKPOINT, recover_dataset
 
     repo = "local/rollout_mw"
-    probe = work / "rollout_probe"  # an uninterrupted run: how long a whole run takes
+    probe = work / "rollout_probe"  # an uninterrupted run: how long its recording takes
     probe.mkdir(parents=True)
-    _, full_seconds = run_killed(rollout_cmd(checkpoint, probe, resume=False), _env(probe), None, probe / "log.txt")
+    _, seconds, started = run_killed(rollout_cmd(checkpoint, probe, resume=False), _env(probe), None,
+                                     probe / "log.txt", after=probe / "ds" / CHECKPOINT)
+    recording_s = seconds - started
     rows, run_no, resume, kept = [], 0, False, []
     run = work / f"rollout_{run_no}"
     while len(rows) < kills:
         run.mkdir(parents=True, exist_ok=True)
-        delay = rng.uniform(0.0, full_seconds)
+        phase, delay = kill_moment(rng, recording_s)
         log = run / "log.txt"
         before = log.read_text() if log.exists() else ""
-        finished, _ = run_killed(rollout_cmd(checkpoint, run, resume), _env(run), delay, log)
+        finished, _, _ = run_killed(rollout_cmd(checkpoint, run, resume), _env(run), delay, log,
+                                    after=None if phase == "start-up" else run / "ds" / CHECKPOINT)
         text = log.read_text()[len(before):]
         if finished:
             run_no, resume, kept = run_no + 1, False, []
@@ -209,7 +248,8 @@ def kill_rollout(kills: int, rng: random.Random, work: Path, checkpoint: Path) -
             record = json.loads((run / "ds" / "pfd_rollout.json").read_text()) if recovered else {"episodes": []}
             consistent = [e["episode_index"] for e in record["episodes"]] == list(range(recovered))
             kept = got
-        row = {"recorder": "lerobot-rollout", "kill": len(rows) + 1, "delay_s": round(delay, 2), "completed": False,
+        row = {"recorder": "lerobot-rollout", "kill": len(rows) + 1, "phase": phase, "delay_s": round(delay, 2),
+               "completed": False,
                "reported": reported, "recovered": recovered, "frames_equal": ok and consistent}
         rows.append(row)
         if recovered < row["reported"] or not (ok and consistent):
@@ -223,11 +263,11 @@ def kill_rollout(kills: int, rng: random.Random, work: Path, checkpoint: Path) -
 
 
 def table(rows: list[dict]) -> str:
-    lines = ["| recorder | kill | after (s) | episodes reported finished | episodes recovered | frames equal |",
-             "|---|---|---|---|---|---|"]
+    lines = ["| recorder | kill | during | at (s) | episodes reported finished | episodes recovered | frames equal |",
+             "|---|---|---|---|---|---|---|"]
     for r in rows:
-        lines.append(f"| {r['recorder']} | {r['kill']} | {r['delay_s']} | {r['reported']} | {r['recovered']} | "
-                     f"{'yes' if r['frames_equal'] else 'NO'} |")
+        lines.append(f"| {r['recorder']} | {r['kill']} | {r['phase']} | {r['delay_s']} | {r['reported']} | "
+                     f"{r['recovered']} | {'yes' if r['frames_equal'] else 'NO'} |")
     return "\n".join(lines)
 
 

@@ -42,7 +42,7 @@ from pfd_gym.policies.loading import load_policy
 from pfd_gym.seeds import COLLECT_SEED_BASE, SEEDS_PER_TASK
 
 from . import columns as C
-from .durable import DurableEpisodes, full_disk_error, recover_dataset, write_json_atomic
+from .durable import DurableEpisodes, full_disk_error, nothing_recorded, recover_dataset, write_json_atomic
 from .record import ACTION_KEY, FPS, IMAGE_KEY, STATE_KEY, dataset_features
 from .video import video_backend
 
@@ -452,6 +452,8 @@ def collect(
 def _resumed_episodes(root: Path, settings: dict) -> tuple[list[CollectedEpisode], float]:
     """The finished episodes of the collection at `root` (recovered if it crashed), refused if made otherwise."""
     path = root / COLLECT_INFO
+    if not path.is_file() and nothing_recorded(root):
+        return [], 0.0  # killed before its first episode began: start afresh
     if not path.is_file():
         raise FileExistsError(f"{root} exists but is no pfd-collect collection ({COLLECT_INFO} is missing); "
                               f"give a new --root, or --overwrite to replace it")

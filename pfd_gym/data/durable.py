@@ -179,6 +179,20 @@ def _readable(path: Path):
         return None
 
 
+def nothing_recorded(root: Path) -> bool:
+    """Whether `root` is what a recording killed before its first checkpoint leaves: no episode, no checkpoint,
+    and nothing but lerobot's metadata of an empty dataset (so that starting afresh loses nothing)."""
+    root = Path(root)
+    if (root / CHECKPOINT).is_file():
+        return False
+    try:
+        info = json.loads((root / INFO).read_text()) if (root / INFO).is_file() else {"total_episodes": 0}
+    except ValueError:
+        info = {"total_episodes": 0}  # torn while lerobot created it
+    files = [p for p in root.rglob("*") if p.is_file()]
+    return info.get("total_episodes") == 0 and all(p.parent == root / "meta" for p in files)
+
+
 def recover_dataset(root: str | Path) -> Recovery:
     """Turn the directory a crashed recording left into a dataset of its durable episodes (see the module doc)."""
     import pyarrow.compute as pc
@@ -187,6 +201,8 @@ def recover_dataset(root: str | Path) -> Recovery:
     if not (root / INFO).is_file():
         raise RecoveryError(f"{root} holds no LeRobotDataset ({INFO} is missing)")
     checkpoint_path = root / CHECKPOINT
+    if not checkpoint_path.is_file() and nothing_recorded(root):
+        return Recovery(root, 0, 0, already_complete=True)  # killed before the recording began
     if not checkpoint_path.is_file():
         raise RecoveryError(
             f"{root} was not recorded with durable episodes ({CHECKPOINT} is missing): only recordings made by "

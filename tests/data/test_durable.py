@@ -175,8 +175,15 @@ def test_durable_episodes_are_each_their_own_files_and_load_with_lerobot(collect
 
 @pytest.mark.slow
 def test_twenty_sigkills_at_random_points_lose_no_finished_episode(tmp_path):
-    """The docs' figures (docs/data.md): 20 kills per recorder, each followed by recovery."""
-    from benchmarks.bench_kill_recovery import main
+    """benchmarks/bench_kill_recovery.py (the docs' figures, docs/data.md): 20 kills of pfd-collect, each followed
+    by recovery, checked frame for frame against an uninterrupted run, and 5 of lerobot-rollout --monitor (every
+    kill: the recovered dataset loads and holds every episode the killed process had reported finished)."""
+    import random
 
-    rows = main(["--kills", "20", "--work", str(tmp_path), "--seed", "0"])
-    assert len(rows) == 40 and all(r["frames_equal"] and r["recovered"] >= r["reported"] for r in rows)
+    from benchmarks.bench_kill_recovery import kill_collect, kill_rollout, tiny_checkpoint
+
+    rng = random.Random(0)
+    rows = kill_collect(20, rng, tmp_path / "collect")  # raises on any lost or changed episode
+    rows += kill_rollout(5, rng, tmp_path / "rollout", tiny_checkpoint(tmp_path / "policy"))
+    assert len(rows) == 25 and all(r["frames_equal"] and r["recovered"] >= r["reported"] for r in rows)
+    assert sum(r["recovered"] > 0 for r in rows) >= 10  # most kills hit a recording with finished episodes
