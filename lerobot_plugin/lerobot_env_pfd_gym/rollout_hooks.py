@@ -179,9 +179,11 @@ class RolloutMonitor:
             if size:
                 self._take(wait=True)
                 C.set_end_reason(buffer, self._end_reason())
+            reason = self._end_reason()
             try:
                 _original(*args, **kwargs)
                 if size:
+                    self._display_end(reason)
                     self._episode_saved(size)  # the record first: recovery cuts it back to the durable episodes
                     self.durable.after_save()
             except Exception as err:
@@ -209,6 +211,9 @@ class RolloutMonitor:
         dataset.clear_episode_buffer = clear_episode_buffer
         if strategy_type == "dagger":
             self._wrap_dagger_events(strategy._events)
+        self._display_mode = ctx.runtime.cfg.display_mode if ctx.runtime.cfg.display_data else None
+        if self._display_mode is not None:
+            self._wrap_telemetry(strategy)
         self._start_episode()
         logger.info("pfd-gym: %s monitors every chunk (threshold %s, terminate_on_alarm %s)",
                     self.name, self.threshold, self.cfg.terminate_on_alarm)
@@ -339,6 +344,41 @@ class RolloutMonitor:
                 events.request_transition("pause_resume")  # the space key: autonomy paused
                 logger.info("pfd-gym: alarm at frame %s (score %.4g > %.4g): handing over to the teleoperator",
                             index, info[f"{p}score"], self.threshold)
+
+    # ---- lerobot's live view (--display_data=true): the monitor beside the observations and actions
+    def display_values(self) -> dict[str, float]:
+        """What the viewer shows of the monitor at this frame, as lerobot's observation scalars:
+        ``<name>.score`` (U_t), ``<name>.threshold`` (when there is one), ``<name>.alarm`` (0 or 1) and
+        ``<name>.end_reason`` (-1 while the episode runs, then the index of its end reason in
+        `pfd_gym.data.columns.END_REASONS`: 0 success, 1 alarm, 2 timeout, 3 hand-over)."""
+        info = getattr(self, "_last", None) or self._info()
+        p = self.name
+        values = {f"{p}.score": float(info[f"{p}_score"]), f"{p}.alarm": float(info[f"{p}_alarm"]),
+                  f"{p}.end_reason": -1.0}
+        if math.isfinite(self.threshold):
+            values[f"{p}.threshold"] = float(self.threshold)
+        return values
+
+    def _wrap_telemetry(self, strategy) -> None:
+        original = strategy._log_telemetry  # every strategy logs its frames through it
+
+        def log_telemetry(obs_processed, action_dict, runtime_ctx, _original=original):
+            if obs_processed is not None:
+                # one call with the observation: lerobot lays the viewer out from its first call's keys
+                obs_processed = {**obs_processed, **self.display_values()}
+            _original(obs_processed, action_dict, runtime_ctx)
+
+        strategy._log_telemetry = log_telemetry
+
+    def _display_end(self, reason: str) -> None:
+        if self._display_mode is None:
+            return
+        from lerobot.utils.visualization_utils import log_visualization_data
+
+        log_visualization_data(self._display_mode, observation={f"{self.name}.end_reason":
+                                                                float(C.END_REASONS.index(reason))})
+
+    _display_mode = None
 
     def _wrap_dagger_events(self, events) -> None:
         from lerobot.rollout.strategies.dagger import DAggerPhase
