@@ -113,6 +113,95 @@ def soak(minutes: float, sample_s: float, fps: float = 30.0, episode_steps: int 
     return samples
 
 
+#: lerobot-rollout's own entry point with two probes of the plugin's RolloutMonitor: each policy tick of the
+#: inference engine is timed (those that started a new chunk are the critical path), and the monitor is kept
+#: for a sampler thread that reads the worker's backlog; the samples go to a JSON-lines file
+ROLLOUT_RUNNER = r"""import json, os, signal, sys, threading, time
+OUT, SAMPLE_S, SECONDS = sys.argv.pop(1), float(sys.argv.pop(1)), float(sys.argv.pop(1))
+sys.argv[0] = "lerobot-rollout"  # before the plugin is imported: it hooks lerobot-rollout at import
+sys.path.insert(0, os.getcwd())
+from benchmarks.bench_soak import proc_status
+import lerobot_env_pfd_gym.rollout_hooks as rh
+
+state = {"monitor": None, "latencies": [], "inferences": 0, "ticks": 0}
+original_attach = rh.RolloutMonitor.attach
+
+def attach(self, ctx, strategy, strategy_type):
+    original_attach(self, ctx, strategy, strategy_type)
+    engine, runner = ctx.policy.inference, self.tap.runner
+    get_action = engine.get_action
+
+    def timed(obs_frame):
+        before = runner._count
+        t0 = time.perf_counter()
+        action = get_action(obs_frame)
+        if runner._count != before:
+            state["latencies"].append(time.perf_counter() - t0)
+            state["inferences"] += 1
+        state["ticks"] += 1
+        return action
+
+    engine.get_action = timed
+    state["monitor"] = self
+
+rh.RolloutMonitor.attach = attach
+
+def sample():
+    import numpy as np
+    t0 = time.perf_counter()
+    with open(OUT, "w") as f:
+        while True:
+            time.sleep(SAMPLE_S)
+            if time.perf_counter() - t0 > SECONDS:  # the end: lerobot-rollout stops on SIGINT, saving what it has
+                os.kill(os.getpid(), signal.SIGINT)
+                return
+            m = state["monitor"]
+            lat, state["latencies"] = state["latencies"], []
+            lat = np.asarray(lat) * 1000 if lat else np.asarray([np.nan])
+            backlog = m.tap.outstanding if m is not None and m.tap is not None else 0
+            row = {"t_s": time.perf_counter() - t0, "episodes": len(m.episodes) if m else 0,
+                   "inferences": state["inferences"], "steps": state["ticks"], **proc_status(),
+                   "backlog_mean": float(backlog), "backlog_max": int(backlog),
+                   "latency_p50_ms": float(np.percentile(lat, 50)), "latency_p95_ms": float(np.percentile(lat, 95)),
+                   "latency_p99_ms": float(np.percentile(lat, 99))}
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+
+threading.Thread(target=sample, daemon=True).start()
+from lerobot.scripts.lerobot_rollout import main
+main()
+"""
+
+
+def soak_rollout(minutes: float, sample_s: float, work: Path) -> list[dict]:
+    """lerobot-rollout --monitor pfd --monitor.async=true (episodic, the Meta-World robot, a tiny SmolVLA
+    checkpoint, 100-step episodes at 30 fps) for `minutes`, sampled by `ROLLOUT_RUNNER`."""
+    import shutil
+    import subprocess
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from benchmarks.bench_kill_recovery import tiny_checkpoint
+
+    shutil.rmtree(work, ignore_errors=True)
+    work.mkdir(parents=True)
+    checkpoint = tiny_checkpoint(work / "policy")
+    samples_file = work / "samples.jsonl"
+    cmd = [sys.executable, "-c", ROLLOUT_RUNNER, str(samples_file), str(sample_s), str(60 * minutes),
+           f"--policy.path={checkpoint}",
+           "--policy.device=cpu", "--robot.type=metaworld", "--robot.task=drawer-open-v3",
+           f"--robot.calibration_dir={work / 'calibration'}", "--robot.episode_length=100",
+           "--dataset.repo_id=local/rollout_soak", f"--dataset.root={work / 'ds'}", "--dataset.single_task=soak",
+           "--dataset.push_to_hub=false", "--dataset.video=false", "--dataset.fps=30", "--fps=30",
+           "--play_sounds=false", "--return_to_initial_position=false", "--strategy.type=episodic",
+           "--dataset.num_episodes=100000", "--dataset.episode_time_s=600", "--dataset.reset_time_s=0",
+           "--monitor", "pfd", "--monitor.async=true"]
+    env = dict(os.environ, HF_HUB_OFFLINE="1", HF_LEROBOT_HOME=str(work / "hf_lerobot"))
+    with open(work / "log.txt", "w") as log:
+        subprocess.run(cmd, stdout=log, stderr=subprocess.STDOUT, env=env, check=True, cwd=Path(__file__).parents[1])
+    return [json.loads(line) for line in samples_file.read_text().splitlines()]
+
+
 def tenths(samples: list[dict]) -> list[dict]:
     """The samples in ten equal spans of time: medians of each column."""
     t_end = samples[-1]["t_s"]
@@ -161,7 +250,11 @@ def markdown(rows: list[dict], checks: dict, samples: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def plot(samples: list[dict], path: Path) -> None:
+TITLES = {"wrapper": "Asynchronous PFD (K = 5) on the tiny SmolVLA, PFDMonitorWrapper",
+          "rollout": "lerobot-rollout --monitor pfd --monitor.async=true, tiny SmolVLA, Meta-World robot"}
+
+
+def plot(samples: list[dict], path: Path, title: str = TITLES["wrapper"]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -186,7 +279,7 @@ def plot(samples: list[dict], path: Path) -> None:
     axes[3].legend(loc="upper right")
     for ax in axes:
         ax.set_ylim(bottom=0)
-    fig.suptitle("Asynchronous PFD (K = 5) on the tiny SmolVLA, PFDMonitorWrapper")
+    fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -201,15 +294,20 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", default="soak_out")
     parser.add_argument("--max-rss-growth-mb", type=float, default=20.0)
     parser.add_argument("--max-latency-ratio", type=float, default=1.5)
+    parser.add_argument("--mode", choices=("wrapper", "rollout"), default="wrapper",
+                        help="PFDMonitorWrapper in this process, or lerobot-rollout --monitor pfd --monitor.async=true")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    samples = soak(args.minutes, args.sample_s, args.fps)
+    if args.mode == "rollout":
+        samples = soak_rollout(args.minutes, args.sample_s, out / "run")
+    else:
+        samples = soak(args.minutes, args.sample_s, args.fps)
     rows = tenths(samples)
     checks = verdict(rows, args.max_rss_growth_mb, args.max_latency_ratio)
     (out / "soak.json").write_text(json.dumps({"samples": samples, "tenths": rows, "checks": checks,
                                                "minutes": args.minutes}, indent=1))
-    plot(samples, out / "soak.png")
+    plot(samples, out / "soak.png", TITLES[args.mode])
     text = markdown(rows, checks, samples)
     (out / "soak.md").write_text(text)
     print(text)
