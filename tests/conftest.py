@@ -156,13 +156,6 @@ def alarm_metrics_by_hand(score_traces, failed, threshold: float) -> dict:
 def checkpoint(tmp_path_factory):
     """A tiny random-weight SmolVLA saved as lerobot saves a trained one (64 px image, 4 state, 4 action),
     for the tests that run lerobot's console scripts on a ``--policy.path``."""
-    from pfd_gym.policies import make_policy_from_config, make_processors, tiny_smolvla_config
+    from benchmarks.bench_kill_recovery import tiny_checkpoint
 
-    out = tmp_path_factory.mktemp("policy")
-    torch.manual_seed(0)
-    config = tiny_smolvla_config()
-    policy = make_policy_from_config(config)
-    pre, post = make_processors(config)
-    for obj in (policy, pre, post):
-        obj.save_pretrained(out)
-    return out
+    return tiny_checkpoint(tmp_path_factory.mktemp("policy"))

@@ -9,25 +9,15 @@ import warnings
 
 import numpy as np
 import pytest
+import test_wrapper
 import torch
-from conftest import assert_same_weights, snapshot
 from test_wrapper import BlinkEnv, run_episode
 
 from pfd_gym import PFD, CalibrationRecord, PFDMonitorWrapper
 from pfd_gym.calibration import CalibrationRecordError, settings_for
-from pfd_gym.policies import make_processors
 from pfd_gym.wrapper.tap import MonitorFault
 
-
-@pytest.fixture
-def tiny(smolvla):
-    policy, _ = smolvla
-    pre, _ = make_processors(policy.config)
-    before = snapshot(policy)
-    yield policy, pre
-    policy.reset()
-    assert_same_weights(policy, before)
-    assert "_get_action_chunk" not in vars(policy) and not hasattr(policy, "_pfd_tap")
+tiny = test_wrapper.tiny  # the tiny SmolVLA fixture, whose weights are checked unchanged after each test
 
 
 def _actions(policy, pre, **wrapper):
