@@ -21,8 +21,10 @@ and ``soak.md`` (a table per tenth of the run, and the growth verdict). The
 verdict compares the last tenth with the second (the first holds the
 allocator's and torch's warm-up): resident memory may grow by at most
 ``--max-rss-growth-mb``, threads and file descriptors not at all, the
-backlog's mean by at most half an inference and its maximum not at all, and the median latency within
-``--max-latency-ratio`` of the second tenth's. Exit status 1 when any grows.
+backlog's mean by at most half an inference and its maximum not at all, and the median latency of the last
+tenth stays within ``--max-latency-ratio`` of the middle tenths' median (not of one tenth: on a shared machine
+the latency follows the load of the other jobs, which each sample records as the 1-minute load average).
+Exit status 1 when any grows. ``--from-json soak.json`` re-renders a finished run.
 """
 
 from __future__ import annotations
@@ -46,7 +48,7 @@ def proc_status() -> dict:
             if key in ("VmRSS", "Threads"):
                 fields[key] = int(value.split()[0])
     return {"rss_mb": fields.get("VmRSS", 0) / 1024, "threads": fields.get("Threads", threading.active_count()),
-            "fds": len(os.listdir("/proc/self/fd"))}
+            "fds": len(os.listdir("/proc/self/fd")), "load_1min": os.getloadavg()[0]}
 
 
 def soak(minutes: float, sample_s: float, fps: float = 30.0, episode_steps: int = 100, seed: int = 0) -> list[dict]:
@@ -211,8 +213,10 @@ def tenths(samples: list[dict]) -> list[dict]:
         if not part:
             continue
         row = {"span": f"{i * t_end / 600:.1f}-{(i + 1) * t_end / 600:.1f} min"}
-        for key in ("rss_mb", "threads", "fds", "backlog_mean", "latency_p50_ms", "latency_p95_ms", "latency_p99_ms"):
-            row[key] = float(np.nanmedian([s[key] for s in part]))
+        for key in ("rss_mb", "threads", "fds", "backlog_mean", "latency_p50_ms", "latency_p95_ms", "latency_p99_ms",
+                    "load_1min"):
+            values = [s[key] for s in part if key in s]
+            row[key] = float(np.nanmedian(values)) if values else math.nan
         row["backlog_max"] = max(s["backlog_max"] for s in part)
         row["inferences"] = part[-1]["inferences"]
         rows.append(row)
@@ -221,6 +225,7 @@ def tenths(samples: list[dict]) -> list[dict]:
 
 def verdict(rows: list[dict], max_rss_growth_mb: float, max_latency_ratio: float) -> dict:
     second, last = rows[1], rows[-1]
+    middle_p50 = float(np.median([r["latency_p50_ms"] for r in rows[1:-1]]))
     checks = {
         "rss_growth_mb": (last["rss_mb"] - second["rss_mb"], last["rss_mb"] - second["rss_mb"] <= max_rss_growth_mb),
         "thread_growth": (last["threads"] - second["threads"], last["threads"] <= second["threads"]),
@@ -228,24 +233,26 @@ def verdict(rows: list[dict], max_rss_growth_mb: float, max_latency_ratio: float
         "backlog_mean_growth": (last["backlog_mean"] - second["backlog_mean"],
                                 last["backlog_mean"] <= second["backlog_mean"] + 0.5),
         "backlog_max_growth": (last["backlog_max"] - second["backlog_max"], last["backlog_max"] <= second["backlog_max"]),
-        "latency_p50_ratio": (last["latency_p50_ms"] / second["latency_p50_ms"],
-                              last["latency_p50_ms"] <= max_latency_ratio * second["latency_p50_ms"]),
+        # against the middle of the run, not one tenth: on a shared machine the latency follows the load beside it
+        "latency_p50_ratio": (last["latency_p50_ms"] / middle_p50, last["latency_p50_ms"] <= max_latency_ratio * middle_p50),
     }
     return {k: {"value": round(float(v), 4), "ok": bool(ok)} for k, (v, ok) in checks.items()}
 
 
 def markdown(rows: list[dict], checks: dict, samples: list[dict]) -> str:
-    head = ("| span | inferences (cum.) | RSS (MB) | threads | fds | backlog mean / max | latency p50 / p95 / p99 (ms) |\n"
-            "|---|---|---|---|---|---|---|")
+    head = ("| span | inferences (cum.) | RSS (MB) | threads | fds | backlog mean / max | latency p50 / p95 / p99 (ms) "
+            "| machine load (1 min) |\n|---|---|---|---|---|---|---|---|")
     lines = [head]
     for r in rows:
+        load = "-" if np.isnan(r.get("load_1min", np.nan)) else f"{r['load_1min']:.1f}"
         lines.append(f"| {r['span']} | {r['inferences']} | {r['rss_mb']:.1f} | {r['threads']:.0f} | {r['fds']:.0f} | "
                      f"{r['backlog_mean']:.2f} / {r['backlog_max']} | {r['latency_p50_ms']:.1f} / "
-                     f"{r['latency_p95_ms']:.1f} / {r['latency_p99_ms']:.1f} |")
+                     f"{r['latency_p95_ms']:.1f} / {r['latency_p99_ms']:.1f} | {load} |")
     last = samples[-1]
     lines.append("")
     lines.append(f"{last['t_s'] / 60:.1f} min, {last['episodes']} episodes, {last['inferences']} inferences, "
-                 f"{last['steps']} env steps. Last tenth against the second: " + "; ".join(
+                 f"{last['steps']} env steps. Last tenth against the second (latency: against the median of the middle "
+                 f"tenths): " + "; ".join(
                      f"{k} {v['value']} ({'ok' if v['ok'] else 'GROWS'})" for k, v in checks.items()))
     return "\n".join(lines) + "\n"
 
@@ -277,8 +284,13 @@ def plot(samples: list[dict], path: Path, title: str = TITLES["wrapper"]) -> Non
     axes[3].set_ylabel("critical path (ms)")
     axes[3].set_xlabel("minutes")
     axes[3].legend(loc="upper right")
+    load = [s.get("load_1min") for s in samples]
+    if all(x is not None for x in load):
+        twin = axes[3].twinx()
+        twin.plot(t, load, color="grey", alpha=0.5, lw=0.8)
+        twin.set_ylabel("machine load (1 min)", color="grey")
     for ax in axes:
-        ax.set_ylim(bottom=0)
+        ax.set_ylim(bottom=0, top=1.15 * max(line.get_ydata().max() for line in ax.get_lines()))
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
@@ -296,17 +308,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-latency-ratio", type=float, default=1.5)
     parser.add_argument("--mode", choices=("wrapper", "rollout"), default="wrapper",
                         help="PFDMonitorWrapper in this process, or lerobot-rollout --monitor pfd --monitor.async=true")
+    parser.add_argument("--from-json", default=None, help="re-render the table, plot and verdict of a soak.json")
     args = parser.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    if args.mode == "rollout":
+    if args.from_json:
+        stored = json.loads(Path(args.from_json).read_text())
+        samples, args.minutes = stored["samples"], stored["minutes"]
+        args.mode = stored.get("mode", args.mode)
+    elif args.mode == "rollout":
         samples = soak_rollout(args.minutes, args.sample_s, out / "run")
     else:
         samples = soak(args.minutes, args.sample_s, args.fps)
     rows = tenths(samples)
     checks = verdict(rows, args.max_rss_growth_mb, args.max_latency_ratio)
     (out / "soak.json").write_text(json.dumps({"samples": samples, "tenths": rows, "checks": checks,
-                                               "minutes": args.minutes}, indent=1))
+                                               "minutes": args.minutes, "mode": args.mode}, indent=1))
     plot(samples, out / "soak.png", TITLES[args.mode])
     text = markdown(rows, checks, samples)
     (out / "soak.md").write_text(text)
