@@ -1,8 +1,10 @@
+import math
+
 import numpy as np
 import pytest
 import torch
 
-from pfd_gym.scoring import AGGREGATES, REDUCTIONS, RunningWindow, action_spread, chunk_variance, sliding_window
+from pfd_gym.scoring import AGGREGATES, REDUCTIONS, RunningWindow, action_spread, chunk_variance, nanmax, sliding_window
 
 
 def test_chunk_variance_is_population_variance_averaged_over_horizon_and_dims():
@@ -160,3 +162,24 @@ def test_bad_aggregate_values_are_refused_with_the_valid_ones():
         sliding_window(np.ones(3), 2, "median")
     with pytest.raises(ValueError, match=message):
         RunningWindow(2, "median")
+
+
+@pytest.mark.parametrize(
+    ("aggregate", "expected"),
+    [
+        # u = 1, 3, NaN (unscored), 5 with T_w = 2: U at the NaN is NaN; the next window holds NaN and 5
+        ("padded_mean", [0.5, 2.0, math.nan, 2.5]),  # scored values / T_w
+        ("mean", [1.0, 2.0, math.nan, 5.0]),  # scored values / their count
+        ("max", [1.0, 3.0, math.nan, 5.0]),
+        ("running_mean", [1.0, 2.0, math.nan, 3.0]),  # (1 + 3 + 5) / 3
+        ("cusum", [1.0, 4.0, math.nan, 9.0]),  # goes on from 4
+    ],
+)
+def test_an_unscored_inference_is_nan_and_left_out_of_the_later_windows(aggregate, expected):
+    raw = np.array([1.0, 3.0, math.nan, 5.0])
+    window = RunningWindow(2, aggregate)
+    online = [window.push(u) for u in raw]
+    np.testing.assert_array_equal(online, expected)
+    np.testing.assert_array_equal(sliding_window(raw, 2, aggregate), expected)
+    assert window.max == max(x for x in expected if not math.isnan(x))
+    assert math.isnan(nanmax([math.nan])) and math.isnan(RunningWindow(2).max)
