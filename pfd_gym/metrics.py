@@ -17,7 +17,7 @@ import numpy as np
 from scipy import stats
 from sklearn.metrics import roc_auc_score
 
-from .scoring import sliding_window
+from .scoring import nanmax, sliding_window
 
 # Detection times are only meaningful when the detector works at all.
 MIN_RATE_FOR_DETECTION_TIME = 0.4
@@ -97,7 +97,7 @@ def format_detection_time(value: float | None, tpr: float | None, tnr: float | N
 def summarize(score_traces, failed, threshold: float) -> dict[str, float | int]:
     """Every metric of section 2 item 9 for one set of evaluation rollouts."""
     failed = np.asarray(failed, dtype=bool).ravel()
-    u_max = [float(np.max(t)) if len(t) else float("nan") for t in score_traces]
+    u_max = [nanmax(t) for t in score_traces]  # over the scored inferences (an unscored one is NaN)
     bal, tpr, tnr = balanced_accuracy(u_max, failed, threshold)
     return {
         "auroc": auroc(u_max, failed),

@@ -35,8 +35,12 @@ PLOT_FILE = "monitor_scores.png"
 
 
 def _section(name, settings, episodes, threshold, window, aggregate="padded_mean") -> dict:
-    failed = [not e.success for e in episodes]
     traces = windowed([e.raw[name] for e in episodes], window, aggregate)
+    # an episode of which no inference could be scored (--monitor.on_error=continue) has no U_max to rank
+    scored = [i for i, t in enumerate(traces) if not math.isnan(nanmax(t))]
+    unscored = len(episodes) - len(scored)
+    episodes, traces = [episodes[i] for i in scored], [traces[i] for i in scored]
+    failed = [not e.success for e in episodes]
     if threshold is None:
         from pfd_gym.metrics import auroc
 
@@ -46,7 +50,7 @@ def _section(name, settings, episodes, threshold, window, aggregate="padded_mean
                    "num_failures": int(sum(failed)), "num_successes": int(len(failed) - sum(failed))}
     else:
         metrics = summarize(traces, failed, threshold)
-    return {"name": name, "settings": settings, **metrics}
+    return {"name": name, "settings": settings, **metrics, "unscored_episodes": unscored}
 
 
 def _trace(raw: list, cfg, threshold) -> dict:
