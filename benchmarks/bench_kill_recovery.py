@@ -59,7 +59,7 @@ def _env(run: Path) -> dict:
 
 
 def collect_cmd(root: Path, resume: bool) -> list[str]:
-    return [sys.executable, "-m", "pfd_gym.data.collect", "--policy", "tiny-random-smolvla", "--tasks", COLLECT_TASKS,
+    return [sys.executable, "-m", "pfd_gym.data.collect_cli", "--policy", "tiny-random-smolvla", "--tasks", COLLECT_TASKS,
             "--episodes-per-task", str(COLLECT_EPISODES_PER_TASK), "--max-episode-steps", str(COLLECT_STEPS),
             "--root", str(root), "--resume" if resume else "--overwrite"]
 

@@ -64,7 +64,9 @@ class _YieldPoints:
 
 
 class WorkerError(RuntimeError):
-    """The worker thread failed while scoring an inference; the cause is chained."""
+    """The worker thread failed while scoring an inference (``index``, 1-based); the cause is chained."""
+
+    index: int | None = None
 
 
 class PendingScore:
@@ -89,7 +91,9 @@ class PendingScore:
         if not self._done.wait(timeout):
             raise TimeoutError(f"the score of inference {self.index} was not ready within {timeout} s")
         if self._error is not None:
-            raise WorkerError(f"scoring inference {self.index} failed in the worker: {self._error!r}") from self._error
+            error = WorkerError(f"scoring inference {self.index} failed in the worker: {self._error!r}")
+            error.index = self.index
+            raise error from self._error
         return self._value
 
     def _set(self, value=None, error: BaseException | None = None) -> None:

@@ -55,8 +55,7 @@ class Inference:
                 u = self.score.result()
             except WorkerError as err:
                 if not self.tolerate:
-                    raise MonitorFault(f"the monitor's worker failed on inference {self.score.index}: "
-                                       f"{err.__cause__!r}") from err
+                    raise worker_fault(err) from err
                 self.fault = f"worker: {err.__cause__!r}"
                 logger.warning("pfd-gym: the monitor's worker failed on inference %d (%r); that inference is "
                                "unmonitored (u = NaN), the run goes on", self.score.index, err.__cause__)
@@ -64,6 +63,13 @@ class Inference:
         else:
             u = self.score
         return u.detach().float().cpu().numpy()
+
+
+def worker_fault(err: WorkerError) -> MonitorFault:
+    """The one message of a failed asynchronous score, whether it is met when the score is taken or at the next
+    inference (which `AsyncMonitor` refuses while a failure is pending)."""
+    return MonitorFault(f"the monitor's worker failed on inference {err.index}: {err.__cause__!r} (on_error='stop'; "
+                        f"on_error='continue' goes on unmonitored)")
 
 
 def non_finite_inputs(batch: dict) -> list[str]:
@@ -148,6 +154,8 @@ class PolicyTap:
                     self.pending.append(Inference(u.detach(), stamp))
                 return chunk
             except Exception as err:  # noqa: BLE001 -- the monitor's failure, never the robot's action
+                if not tolerate and isinstance(err, WorkerError):
+                    raise worker_fault(err) from err  # an earlier inference's score, refused before this one
                 if not tolerate:
                     raise MonitorFault(f"{self.monitor.name} could not score this inference: {err} (on_error='stop'; "
                                        f"on_error='continue' goes on unmonitored)") from err
