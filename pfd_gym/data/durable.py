@@ -61,7 +61,7 @@ def write_json_atomic(path: Path, data) -> None:
     write_atomic(path, write)
 
 
-def _fsync_tree(paths) -> None:
+def _fsync_files(paths) -> None:
     for p in paths:
         try:
             fd = os.open(p, os.O_RDONLY)
@@ -129,7 +129,7 @@ class DurableEpisodes:
         syncing `files`, the last episode's, to the disk: the checkpoint never counts what a power cut can lose)."""
         meta = self.dataset.meta
         root = Path(meta.root)
-        _fsync_tree(files)
+        _fsync_files(files)
         write_json_atomic(root / CHECKPOINT, {
             "episodes": int(meta.total_episodes),
             "frames": int(meta.total_frames),
